@@ -148,5 +148,5 @@ def test_only_pixels_near_the_object_are_cast():
     poses, intr, _ = sample_cameras(np.random.default_rng(5), 3, RenderConfig())
     depth = render_depth_batch(Counting(), resting(box), poses, intr, 600, 600, bounds=box.bounds)
     assert len(cast_sizes) == 1  # one batched cast for all cameras
-    object_px = (depth < depth.max(axis=(1, 2), keepdims=True) - 0.01).sum()
+    object_px = (depth < table_depth(poses, intr, 600, 600) - 1e-3).sum()
     assert object_px <= cast_sizes[0] < 3 * 4000  # a few thousand rays per image, not 360,000
