@@ -1,0 +1,198 @@
+"""Antipodal parallel-jaw grasps on a mesh, sampled inside the friction cone and pruned for coverage.
+
+Dex-Net 2.0's sampler (REFERENCE.md "Antipodal grasp sampling"): a surface point, a jaw axis
+drawn inside its friction cone, the second contact where the opposite jaw meets the surface;
+kept when both contacts lie in their cones and the width fits the gripper, then thinned so no
+two grasps are closer than the coverage distance. All candidates are cast in one batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from datagen.config import GraspsConfig, GripperConfig
+from datagen.raycast import MeshRaycaster, jaw_contacts
+
+
+@dataclass
+class Grasps:
+    """n parallel-jaw grasps in the object frame (metres).
+
+    centers : (n, 3) midpoint of the two contacts.
+    axes : (n, 3) unit jaw axis, from contact 0 to contact 1.
+    widths : (n,) distance between the contacts.
+    contacts : (n, 2, 3) contact points; jaw 0 closes along +axis onto contact 0, jaw 1 along -axis.
+    normals_in : (n, 2, 3) unit inward surface normals at the contacts.
+    """
+
+    centers: np.ndarray
+    axes: np.ndarray
+    widths: np.ndarray
+    contacts: np.ndarray
+    normals_in: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.centers)
+
+    def subset(self, mask_or_index) -> "Grasps":
+        """The grasps selected by a (n,) bool mask or an integer index array."""
+        sel = np.asarray(mask_or_index)
+        return Grasps(
+            centers=self.centers[sel],
+            axes=self.axes[sel],
+            widths=self.widths[sel],
+            contacts=self.contacts[sel],
+            normals_in=self.normals_in[sel],
+        )
+
+    @classmethod
+    def empty(cls) -> "Grasps":
+        return cls(
+            centers=np.zeros((0, 3)),
+            axes=np.zeros((0, 3)),
+            widths=np.zeros(0),
+            contacts=np.zeros((0, 2, 3)),
+            normals_in=np.zeros((0, 2, 3)),
+        )
+
+
+def sample_surface(mesh, count: int, rng: np.random.Generator):
+    """Area-weighted uniform points on the mesh surface.
+
+    Returns points : (count, 3) metres and face_index : (count,) int, both drawn from rng only.
+    """
+    areas = mesh.area_faces
+    cdf = np.cumsum(areas)
+    face_index = np.searchsorted(cdf, rng.random(count) * cdf[-1], side="right")
+    face_index = np.minimum(face_index, len(areas) - 1)
+    uv = rng.random((count, 2))
+    # Reflect the upper triangle of the unit square back so (u, v) is uniform on the triangle.
+    flip = uv.sum(axis=1) > 1.0
+    uv[flip] = 1.0 - uv[flip]
+    tri = mesh.triangles[face_index]
+    points = tri[:, 0] + uv[:, :1] * (tri[:, 1] - tri[:, 0]) + uv[:, 1:] * (tri[:, 2] - tri[:, 0])
+    return points, face_index
+
+
+def tangent_basis(normals: np.ndarray):
+    """Two unit tangents t1, t2 : (n, 3) with (t1, t2, normal) orthonormal, for unit normals (n, 3)."""
+    # Cross with the world axis least aligned with each normal, so the cross is never near zero.
+    helper = np.eye(3)[np.argmin(np.abs(normals), axis=1)]
+    t1 = np.cross(normals, helper)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(normals, t1)
+    return t1, t2
+
+
+def in_friction_cones(axes: np.ndarray, normals_in: np.ndarray, friction_coef: float) -> np.ndarray:
+    """(n,) bool: both jaws' closing directions (+axis at contact 0, -axis at contact 1) lie
+    within atan(friction_coef) of the inward normals. axes (n, 3) unit, normals_in (n, 2, 3) unit.
+    """
+    cos_cone = np.cos(np.arctan(friction_coef))
+    dot0 = np.einsum("ij,ij->i", axes, normals_in[:, 0])
+    dot1 = -np.einsum("ij,ij->i", axes, normals_in[:, 1])
+    return (dot0 >= cos_cone) & (dot1 >= cos_cone)
+
+
+def coverage_prune(
+    centers: np.ndarray, axes: np.ndarray, config: GraspsConfig, limit: int
+) -> np.ndarray:
+    """Greedy coverage pruning in candidate order; returns the kept indices (k,), k <= limit.
+
+    A candidate is kept only if for every grasp kept before it
+    |c1 - c2| + coverage_angle_weight * (2/pi) * arccos|a1 . a2| >= coverage_dist.
+    centers (n, 3) metres, axes (n, 3) unit.
+    """
+    kept: list[int] = []
+    kept_centers = np.empty((limit, 3))
+    kept_axes = np.empty((limit, 3))
+    for i in range(len(centers)):
+        if len(kept) == limit:
+            break
+        k = len(kept)
+        if k:
+            dist = np.linalg.norm(kept_centers[:k] - centers[i], axis=1)
+            cos = np.minimum(np.abs(kept_axes[:k] @ axes[i]), 1.0)
+            dist += config.coverage_angle_weight * (2.0 / np.pi) * np.arccos(cos)
+            if np.any(dist < config.coverage_dist):
+                continue
+        kept_centers[k] = centers[i]
+        kept_axes[k] = axes[i]
+        kept.append(i)
+    return np.asarray(kept, dtype=np.int64)
+
+
+def sample_antipodal(
+    mesh,
+    gripper: GripperConfig,
+    rng: np.random.Generator,
+    config: GraspsConfig = GraspsConfig(),
+    caster: MeshRaycaster | None = None,
+) -> Grasps:
+    """Antipodal grasps on a watertight mesh (metres), at most config.target_num_grasps of them.
+
+    num_surface_samples points x num_cone_samples jaw axes v = n + r (cos t t1 + sin t t2),
+    r = mu U(0, 1), t = U(0, 2 pi), n the inward normal. Each closing line through the point
+    along v is cast once (both jaws, all candidates in one batch); a pair is kept when both
+    contacts' closing directions lie within atan(mu) of their inward normals and the width is
+    within [min_width, max_width], then pruned greedily for coverage. Deterministic given rng.
+    """
+    if caster is None:
+        caster = MeshRaycaster.from_trimesh(mesh)
+    mu = config.friction_coef
+    max_width = gripper.max_width
+    m = config.num_surface_samples * config.num_cone_samples
+    if m == 0:
+        return Grasps.empty()
+
+    points, face_index = sample_surface(mesh, config.num_surface_samples, rng)
+    normals = -mesh.face_normals[face_index]
+    t1, t2 = tangent_basis(normals)
+    points = np.repeat(points, config.num_cone_samples, axis=0)
+    normals = np.repeat(normals, config.num_cone_samples, axis=0)
+    t1 = np.repeat(t1, config.num_cone_samples, axis=0)
+    t2 = np.repeat(t2, config.num_cone_samples, axis=0)
+    r = mu * rng.random(m)
+    theta = 2.0 * np.pi * rng.random(m)
+    v = normals + r[:, None] * (np.cos(theta)[:, None] * t1 + np.sin(theta)[:, None] * t2)
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    # Dex-Net flips v at random because its SDF normals have no reliable sign; face normals of a
+    # watertight mesh do, so the random sign instead picks which jaw meets the sampled point,
+    # which keeps the reported axis direction unbiased without wasting half the candidates.
+    sign = np.where(rng.random(m) < 0.5, 1.0, -1.0)
+
+    # Near jaw starts max_width/2 behind the point, far jaw max_width beyond it. A jaw closing
+    # from the midpoint +- max_width/2 (the contact definition used for labelling) starts inside
+    # these segments whenever both gaps t >= (max_width - width)/2, so it finds the same contacts.
+    start_near = points - 0.5 * max_width * v
+    start_far = points + max_width * v
+    centers_cast = 0.5 * (start_near + start_far)
+    axes = sign[:, None] * v
+    contacts, normals_in, found = jaw_contacts(caster, centers_cast, axes, 1.5 * max_width)
+
+    widths = np.linalg.norm(contacts[:, 1] - contacts[:, 0], axis=1)
+    start0 = centers_cast - 0.75 * max_width * axes
+    start1 = centers_cast + 0.75 * max_width * axes
+    gap0 = np.linalg.norm(contacts[:, 0] - start0, axis=1)
+    gap1 = np.linalg.norm(contacts[:, 1] - start1, axis=1)
+    slack = 0.5 * (max_width - widths)
+    ok = (
+        found
+        & (widths >= gripper.min_width)
+        & (widths <= max_width)
+        & (gap0 >= slack)
+        & (gap1 >= slack)
+        & in_friction_cones(axes, normals_in, mu)
+    )
+    idx = np.flatnonzero(ok)
+    grasp_centers = 0.5 * (contacts[idx, 0] + contacts[idx, 1])
+    kept = idx[coverage_prune(grasp_centers, axes[idx], config, config.target_num_grasps)]
+    return Grasps(
+        centers=0.5 * (contacts[kept, 0] + contacts[kept, 1]),
+        axes=axes[kept],
+        widths=widths[kept],
+        contacts=contacts[kept],
+        normals_in=normals_in[kept],
+    )
