@@ -1,0 +1,158 @@
+"""Parallel-jaw gripper poses per stable pose, and their collisions with the object and the table.
+
+The gripper is two box fingers and a palm box (GripperConfig). Per stable pose a grasp is kept
+when its jaw axis lies near the table plane; it is collision-free when, for any approach offset
+about the jaw axis, the open gripper swept along its approach clears the object (python-fcl) and
+the table plane z = 0 (analytic) with the object lifted by table_clearance (REFERENCE.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from datagen.config import GraspsConfig, GripperConfig
+from datagen.grasps import Grasps
+
+
+def approach_offsets(config: GraspsConfig) -> np.ndarray:
+    """(k,) radians: the approach angles tried about the jaw axis, evenly in [-a, +a]."""
+    a = np.deg2rad(config.approach_offset_deg)
+    return np.linspace(-a, a, config.num_approach_offsets)
+
+
+def gripper_rotations(axes: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Gripper orientations in the table frame for jaw axes given in the table frame.
+
+    axes : (n, 3) unit jaw axes; offsets : (k,) radians about the jaw axis.
+    Returns (n, k, 3, 3) rotations whose columns are x = jaw axis, y = z cross x, z = approach.
+    The nominal approach (offset 0) is the part of -z perpendicular to the jaw axis, so the
+    gripper comes down from above; a vertical jaw axis has no such part and gets an arbitrary
+    horizontal approach (such grasps fail the alignment test anyway).
+    """
+    axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
+    down = np.array([0.0, 0.0, -1.0])
+    nominal = down - (axes @ down)[:, None] * axes
+    norm = np.linalg.norm(nominal, axis=1)
+    vertical = norm < 1e-9
+    if np.any(vertical):
+        helper = np.where(np.abs(axes[vertical, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        nominal[vertical] = np.cross(axes[vertical], helper)
+        norm[vertical] = np.linalg.norm(nominal[vertical], axis=1)
+    nominal /= norm[:, None]
+    side = np.cross(axes, nominal)
+    cos, sin = np.cos(offsets)[None, :, None], np.sin(offsets)[None, :, None]
+    # Rodrigues about the jaw axis; nominal is perpendicular to it, so no axial term remains.
+    approach = cos * nominal[:, None] + sin * side[:, None]
+    x = np.broadcast_to(axes[:, None], approach.shape)
+    y = np.cross(approach, x)
+    return np.stack([x, y, approach], axis=-1)
+
+
+def swept_gripper_boxes(gripper: GripperConfig, approach_dist: float, tip_depth: float):
+    """The open gripper swept along its approach, as boxes in the gripper frame (metres).
+
+    The gripper frame has its origin at the grasp centre, x along the jaw axis, z along the
+    approach; fingertips reach tip_depth past the centre. Translating a box along one of its own
+    axes sweeps a longer box, so the path from approach_dist back to the grasp pose is exact.
+    Returns centres (3, 3) and half extents (3, 3): finger at -x, finger at +x, palm.
+    """
+    finger_x = 0.5 * gripper.max_width + 0.5 * gripper.finger_thickness
+    finger_len = gripper.finger_length + approach_dist
+    finger_z = tip_depth - 0.5 * finger_len
+    palm_front = tip_depth - gripper.finger_length
+    palm_len = gripper.palm_thickness + approach_dist
+    palm_z = palm_front - 0.5 * palm_len
+    palm_width = gripper.max_width + 2.0 * gripper.finger_thickness
+    centres = np.array([[-finger_x, 0.0, finger_z], [finger_x, 0.0, finger_z], [0.0, 0.0, palm_z]])
+    half = 0.5 * np.array(
+        [
+            [gripper.finger_thickness, gripper.finger_breadth, finger_len],
+            [gripper.finger_thickness, gripper.finger_breadth, finger_len],
+            [palm_width, gripper.palm_breadth, palm_len],
+        ]
+    )
+    return centres, half
+
+
+class CollisionChecker:
+    """Gripper-versus-object-and-table checks for one mesh, reused across its stable poses.
+
+    mesh : trimesh.Trimesh in metres (object frame). tip_depth : metres the fingertips reach past
+    the grasp centre along the approach; default half the finger length (contacts mid-pad).
+    """
+
+    def __init__(
+        self,
+        mesh,
+        gripper: GripperConfig,
+        config: GraspsConfig = GraspsConfig(),
+        tip_depth: float | None = None,
+    ):
+        import fcl
+
+        self._fcl = fcl
+        self.gripper = gripper
+        self.config = config
+        self.tip_depth = 0.5 * gripper.finger_length if tip_depth is None else tip_depth
+        self.offsets = approach_offsets(config)
+        self.box_centres, self.box_half = swept_gripper_boxes(
+            gripper, config.approach_dist, self.tip_depth
+        )
+        model = fcl.BVHModel()
+        model.beginModel(len(mesh.vertices), len(mesh.faces))
+        model.addSubModel(
+            np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int32)
+        )
+        model.endModel()
+        self._mesh_obj = fcl.CollisionObject(model, fcl.Transform())
+        self._box_objs = [
+            fcl.CollisionObject(fcl.Box(*(2.0 * h)), fcl.Transform()) for h in self.box_half
+        ]
+        self._request = fcl.CollisionRequest()
+
+    def aligned(self, axes_table: np.ndarray) -> np.ndarray:
+        """(n,) bool: jaw axes (n, 3) in the table frame within table_alignment_deg of the table plane."""
+        return np.abs(axes_table[:, 2]) <= np.sin(np.deg2rad(self.config.table_alignment_deg))
+
+    def _hits_object(self, rotation: np.ndarray, translation: np.ndarray) -> bool:
+        """Whether any swept box at gripper pose (rotation (3, 3), translation (3,)) in the object
+        frame touches the mesh."""
+        fcl = self._fcl
+        for obj, centre in zip(self._box_objs, self.box_centres):
+            obj.setTransform(fcl.Transform(rotation, translation + rotation @ centre))
+            if fcl.collide(obj, self._mesh_obj, self._request, fcl.CollisionResult()):
+                return True
+        return False
+
+    def check_pose(self, grasps: Grasps, T_obj_table: np.ndarray):
+        """Alignment and collision of every grasp with the object resting in one stable pose.
+
+        grasps : n grasps in the object frame. T_obj_table : (4, 4) object-to-table transform of
+        the resting pose (table plane z = 0, normal +z); the object is lifted by table_clearance.
+        Returns aligned (n,) bool and collision_free (n,) bool (False wherever not aligned).
+        """
+        n = len(grasps)
+        R = np.asarray(T_obj_table, dtype=np.float64)[:3, :3]
+        t = np.asarray(T_obj_table, dtype=np.float64)[:3, 3] + [0.0, 0.0, self.config.table_clearance]
+        axes_table = grasps.axes @ R.T
+        aligned = self.aligned(axes_table)
+        free = np.zeros(n, dtype=bool)
+        idx = np.flatnonzero(aligned)
+        if len(idx) == 0:
+            return aligned, free
+        rot_table = gripper_rotations(axes_table[idx], self.offsets)  # (m, k, 3, 3)
+        centres_table = grasps.centers[idx] @ R.T + t  # (m, 3)
+        # Lowest point of each swept box: its centre's height minus its half extents projected
+        # on z; the table is hit when that is below z = 0.
+        box_z = centres_table[:, None, None, 2] + np.einsum("mkj,bj->mkb", rot_table[..., 2, :], self.box_centres)
+        reach = np.einsum("mkj,bj->mkb", np.abs(rot_table[..., 2, :]), self.box_half)
+        clears_table = np.all(box_z - reach >= 0.0, axis=2)  # (m, k)
+        # Gripper poses in the object frame, where the mesh BVH stays fixed.
+        rot_obj = np.einsum("ji,mkjl->mkil", R, rot_table)
+        centres_obj = grasps.centers[idx]
+        for row, i in enumerate(idx):
+            for k in np.flatnonzero(clears_table[row]):
+                if not self._hits_object(rot_obj[row, k], centres_obj[row]):
+                    free[i] = True
+                    break
+        return aligned, free
