@@ -1,0 +1,400 @@
+"""`datagen build`: every object through the pipeline, in parallel, into resumable shards.
+
+Objects are processed by worker processes, each writing its datapoints to a staging file
+(`OUT/.staging/`, renamed when whole). The main process appends staged objects to the shards in
+the order of the sorted mesh files, so the dataset depends only on the seed and config, not on
+the worker count or on which object finishes first. After every shard the manifest records the
+cursor (next object, rows of it already written); a killed build, run again, restarts from that
+cursor and reuses whatever staging files are whole, and the result equals an uninterrupted build.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import shutil
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from . import __version__
+from .config import BuildConfig
+from .ingest import MeshRejected, list_meshes, object_id_for, prepare_mesh
+from .schema import FIELDS, MANIFEST_NAME, SCHEMA_VERSION, SHARD_DIR, empty_rows
+from .seeding import derive_id, stage_rng
+from .shards import read_manifest, shard_path, write_json_atomic, write_shard
+
+STAGING = ".staging"
+RENDER_BATCH = 10  # images rendered per batched ray cast (memory: 10 x H x W float32)
+
+
+class BuildError(RuntimeError):
+    """The build cannot proceed for a reason the user can fix; str says how."""
+
+
+@dataclass
+class StageTimes:
+    ingest: float = 0.0
+    poses: float = 0.0
+    grasps: float = 0.0
+    quality: float = 0.0
+    collision: float = 0.0
+    render: float = 0.0
+    crops: float = 0.0
+
+
+def object_datapoints(path: str | Path, config: BuildConfig):
+    """Run one mesh through the pipeline.
+
+    Returns (summary dict, rows dict of schema arrays or None, StageTimes). A rejected mesh gives
+    a summary with status "skipped" and its reason.
+    """
+    from .collision import CollisionChecker
+    from .crops import crop_grasps
+    from .grasps import sample_antipodal
+    from .poses import stable_poses
+    from .quality import robust_quality
+    from .raycast import MeshRaycaster
+    from .render import render_depth_batch, sample_cameras
+
+    path = Path(path)
+    times = StageTimes()
+    summary = {"name": path.stem, "file": str(path), "object_id": None, "status": "skipped",
+               "reason": None, "poses": 0, "grasps": 0, "datapoints": 0, "positives": 0,
+               "positive_rate": None, "seconds": 0.0}
+    start = time.perf_counter()
+    try:
+        obj = prepare_mesh(path, config.ingest)
+    except MeshRejected as exc:
+        summary["reason"] = str(exc)
+        return summary, None, times
+    summary["object_id"] = obj.object_id
+    oid, seed = obj.object_id, config.seed
+    times.ingest = time.perf_counter() - start
+
+    t = time.perf_counter()
+    transforms, _ = stable_poses(obj.mesh, config.poses.min_prob)
+    times.poses = time.perf_counter() - t
+
+    t = time.perf_counter()
+    caster = MeshRaycaster.from_trimesh(obj.mesh)
+    grasps = sample_antipodal(obj.mesh, config.gripper, stage_rng(seed, oid, "grasps"),
+                              config.grasps, caster)
+    times.grasps = time.perf_counter() - t
+    summary["poses"], summary["grasps"] = len(transforms), len(grasps)
+    if len(grasps) == 0:
+        summary["reason"] = "no antipodal grasp fits the gripper (the object may be too large)"
+        summary["seconds"] = time.perf_counter() - start
+        return summary, None, times
+
+    t = time.perf_counter()
+    robust, quality = robust_quality(
+        caster, grasps.centers, grasps.axes, obj.center_of_mass, config.quality,
+        config.gripper.max_width, config.gripper.finger_radius, stage_rng(seed, oid, "quality"),
+    )
+    times.quality = time.perf_counter() - t
+
+    checker = CollisionChecker(obj.mesh, config.gripper, config.grasps)
+    grasp_ids = np.array([derive_id("grasp", oid, g) for g in range(len(grasps))], dtype=np.int64)
+    render, crops = config.render, config.crops
+    threshold = config.quality.label_threshold
+    chunks = []
+    for pose_index, T_pose in enumerate(transforms):
+        t = time.perf_counter()
+        aligned, collision_free = checker.check_pose(grasps, T_pose)
+        times.collision += time.perf_counter() - t
+        keep = np.flatnonzero(aligned)
+        if len(keep) == 0:
+            continue
+        free = collision_free[keep]
+        pose_robust = np.where(free, robust[keep], 0.0)
+        pose_id = derive_id("pose", oid, pose_index)
+        cam_poses, intrinsics, offsets = sample_cameras(
+            stage_rng(seed, oid, f"render/{pose_index}"), render.images_per_pose, render
+        )
+        # The table is the same everywhere, so moving the object by an offset on it is moving
+        # the camera by minus the offset: every image of a pose then shares one object transform.
+        cam_poses = cam_poses.copy()
+        cam_poses[:, :2, 3] -= offsets
+        centers = grasps.centers[keep] @ T_pose[:3, :3].T + T_pose[:3, 3]
+        axes = grasps.axes[keep] @ T_pose[:3, :3].T
+        k = len(keep)
+        for batch in range(0, render.images_per_pose, RENDER_BATCH):
+            views = range(batch, min(batch + RENDER_BATCH, render.images_per_pose))
+            t = time.perf_counter()
+            depths = render_depth_batch(caster, T_pose, cam_poses[views.start:views.stop],
+                                        intrinsics[views.start:views.stop], render.height,
+                                        render.width, bounds=obj.mesh.bounds)
+            times.render += time.perf_counter() - t
+            for view, depth in zip(views, depths):
+                t = time.perf_counter()
+                images, grasp_depth, hand_pose = crop_grasps(
+                    depth, intrinsics[view], cam_poses[view], centers, axes,
+                    config.gripper.max_width, crops.crop_size, crops.out_size,
+                )
+                times.crops += time.perf_counter() - t
+                chunks.append({
+                    "depth_ims": images.astype(np.float32),
+                    "grasp_depth": grasp_depth.astype(np.float32),
+                    "robust_quality": pose_robust.astype(np.float32),
+                    "quality": quality[keep].astype(np.float32),
+                    "label": (pose_robust > threshold).astype(np.uint8),
+                    "collision_free": free.astype(bool),
+                    "object_id": np.full(k, oid, dtype=np.int64),
+                    "pose_id": np.full(k, pose_id, dtype=np.int64),
+                    "image_id": np.full(k, derive_id("image", oid, pose_index, view),
+                                        dtype=np.int64),
+                    "grasp_id": grasp_ids[keep],
+                    "hand_pose": hand_pose.astype(np.float32),
+                    "camera_intr": np.tile(intrinsics[view].astype(np.float32), (k, 1)),
+                    "camera_pose": np.tile(cam_poses[view].astype(np.float32), (k, 1, 1)),
+                })
+    summary["seconds"] = time.perf_counter() - start
+    if not chunks:
+        summary["reason"] = "no grasp has its jaw axis parallel to the table in any stable pose"
+        return summary, None, times
+    rows = {name: np.concatenate([c[name] for c in chunks]) for name in FIELDS}
+    summary["status"] = "ok"
+    summary["datapoints"] = int(len(rows["label"]))
+    summary["positives"] = int(rows["label"].sum())
+    summary["positive_rate"] = summary["positives"] / summary["datapoints"]
+    return summary, rows, times
+
+
+def _staging_file(out: Path, index: int, object_id: int) -> Path:
+    return out / STAGING / f"object-{index:06d}-{object_id}.h5"
+
+
+def _stage_object(index: int, path: str, config: BuildConfig, staging: str) -> tuple:
+    """Worker: process one object and write its rows to the staging file (atomic)."""
+    summary, rows, times = object_datapoints(path, config)
+    target = Path(staging)
+    tmp = target.with_name(target.name + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        for key, value in summary.items():
+            f.attrs[key] = "" if value is None else value
+        for key, value in times.__dict__.items():
+            f.attrs[f"time_{key}"] = value
+        if rows is not None:
+            for name in FIELDS:
+                f.create_dataset(name, data=rows[name])
+    os.replace(tmp, target)
+    return index, summary
+
+
+def _read_staged(path: Path):
+    with h5py.File(path, "r") as f:
+        summary = {}
+        for key in ("name", "file", "object_id", "status", "reason", "poses", "grasps",
+                    "datapoints", "positives", "positive_rate", "seconds"):
+            value = f.attrs[key]
+            value = value.item() if hasattr(value, "item") else value
+            summary[key] = None if value == "" else value
+        times = {k[5:]: float(v) for k, v in f.attrs.items() if k.startswith("time_")}
+        rows = {name: f[name][()] for name in FIELDS} if "label" in f else None
+    return summary, rows, times
+
+
+def _versions() -> dict:
+    import open3d
+    import scipy
+    import trimesh
+
+    return {"python": platform.python_version(), "numpy": np.__version__,
+            "scipy": scipy.__version__, "trimesh": trimesh.__version__,
+            "open3d": open3d.__version__, "h5py": h5py.__version__}
+
+
+def _new_manifest(config: BuildConfig, meshes: list[Path]) -> dict:
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "graspforge_version": __version__,
+        "versions": _versions(),
+        "config": config.to_dict(),
+        "config_hash": config.content_hash(),
+        "seed": config.seed,
+        "label_threshold": config.quality.label_threshold,
+        "out_size": config.crops.out_size,
+        "meshes": [str(p) for p in meshes],
+        "complete": False,
+        "cursor": {"object": 0, "row": 0},
+        "objects": [],
+        "shards": [],
+        "totals": {},
+    }
+
+
+def _open_output(out: Path, config: BuildConfig, meshes: list[Path]) -> dict:
+    """The manifest to continue from: new, or an earlier interrupted build with this config."""
+    manifest_path = out / MANIFEST_NAME
+    if manifest_path.exists():
+        manifest = read_manifest(out)
+        if manifest.get("config_hash") != config.content_hash():
+            raise BuildError(
+                f"--out {out} holds a dataset built with another config or seed; "
+                "use a new --out folder, or the same arguments to resume it."
+            )
+        if manifest.get("meshes") != [str(p) for p in meshes]:
+            raise BuildError(
+                f"--out {out} was built from another set of meshes; use a new --out folder, "
+                "or the same --meshes and --max-objects to resume it."
+            )
+        # Anything beyond the recorded shards is from the interrupted run: drop it.
+        listed = {entry["file"] for entry in manifest["shards"]}
+        for path in (out / SHARD_DIR).glob("*"):
+            if f"{SHARD_DIR}/{path.name}" not in listed:
+                path.unlink()
+        return manifest
+    if out.exists() and any(out.iterdir()):
+        raise BuildError(
+            f"--out {out} exists and is not a graspforge dataset; give an empty or new folder."
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = _new_manifest(config, meshes)
+    write_json_atomic(manifest_path, manifest)
+    return manifest
+
+
+def _totals(manifest: dict) -> dict:
+    objects = manifest["objects"]
+    datapoints = sum(o["datapoints"] for o in objects)
+    positives = sum(o["positives"] for o in objects)
+    return {
+        "objects": sum(o["status"] == "ok" for o in objects),
+        "objects_skipped": sum(o["status"] != "ok" for o in objects),
+        "datapoints": datapoints,
+        "positives": positives,
+        "positive_rate": positives / datapoints if datapoints else None,
+        "shards": len(manifest["shards"]),
+        "stage_seconds": {
+            stage: sum(o.get("stage_seconds", {}).get(stage, 0.0) for o in objects)
+            for stage in StageTimes.__dataclass_fields__
+        },
+    }
+
+
+def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
+                  workers: int | None = None, progress: bool = True) -> dict:
+    """Build (or resume) the dataset in `out` from the meshes in `meshes_dir`; returns the manifest."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    meshes = list_meshes(meshes_dir)
+    if config.max_objects:
+        meshes = meshes[: config.max_objects]
+    if not meshes:
+        raise BuildError(f"--meshes {meshes_dir}: no mesh files (.obj .stl .ply .off .glb) in it.")
+    manifest = _open_output(out, config, meshes)
+    staging_dir = out / STAGING
+    staging_dir.mkdir(exist_ok=True)
+    for stale in staging_dir.glob("*.tmp"):
+        stale.unlink()
+
+    rows_per_shard = config.shards.rows_per_shard
+    first, skip_rows = manifest["cursor"]["object"], manifest["cursor"]["row"]
+    # Objects before the cursor's are in the shards already; their summaries are in the manifest.
+    manifest["objects"] = manifest["objects"][:first]
+    ids = [object_id_for(p, config.ingest) for p in meshes]
+    staged = {i: _staging_file(out, i, ids[i]) for i in range(first, len(meshes))}
+
+    workers = workers or os.cpu_count() or 1
+    summaries: list[dict] = list(manifest["objects"])
+    pending: list[list] = []  # [object index, rows, next unwritten row], in object order
+    consumed = first  # objects before this one are read from staging
+    produced = 0
+    started = time.perf_counter()
+    bar = tqdm(total=len(meshes), initial=first, unit="obj", disable=not progress,
+               desc="objects", dynamic_ncols=True)
+
+    def flush(final: bool) -> None:
+        """Write every full shard the pending rows make (and the short last one if final)."""
+        while True:
+            available = sum(len(r["label"]) - at for _, r, at in pending)
+            if available == 0 or (available < rows_per_shard and not final):
+                return
+            take, parts = min(rows_per_shard, available), []
+            while take > sum(len(p["label"]) for p in parts):
+                need = take - sum(len(p["label"]) for p in parts)
+                entry = pending[0]
+                _, rows, at = entry
+                part = {name: arr[at: at + need] for name, arr in rows.items()}
+                parts.append(part)
+                entry[2] += len(part["label"])
+                if entry[2] == len(rows["label"]):
+                    pending.pop(0)
+            shard_rows = {name: np.concatenate([p[name] for p in parts]) for name in FIELDS}
+            index = len(manifest["shards"])
+            target = shard_path(out, index)
+            sha = write_shard(target, shard_rows, config.crops.out_size,
+                              config.quality.label_threshold, config.shards.compression)
+            manifest["shards"].append({"file": f"{SHARD_DIR}/{target.name}",
+                                       "rows": int(take), "sha256": sha})
+            cursor = (pending[0][0], pending[0][2]) if pending else (consumed, 0)
+            manifest["cursor"] = {"object": cursor[0], "row": cursor[1]}
+            manifest["objects"] = summaries[: cursor[0]]
+            manifest["totals"] = _totals(manifest)
+            write_json_atomic(out / MANIFEST_NAME, manifest)
+            for done in range(first, cursor[0]):  # wholly in shards: staging no longer needed
+                staged[done].unlink(missing_ok=True)
+
+    executor = ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
+    try:
+        futures = {}
+        if executor is not None:
+            for i in range(first, len(meshes)):
+                if not staged[i].exists():
+                    futures[i] = executor.submit(
+                        _stage_object, i, str(meshes[i]), config, str(staged[i])
+                    )
+        for i in range(first, len(meshes)):
+            if i in futures:
+                futures[i].result()
+            elif not staged[i].exists():
+                _stage_object(i, str(meshes[i]), config, str(staged[i]))
+            summary, rows, times = _read_staged(staged[i])
+            summary["stage_seconds"] = times
+            summaries.append(summary)
+            consumed = i + 1
+            if rows is not None:
+                start_row = skip_rows if i == first else 0
+                pending.append([i, rows, start_row])
+                produced += len(rows["label"]) - start_row
+            flush(final=False)
+            bar.update(1)
+            elapsed = max(time.perf_counter() - started, 1e-9)
+            bar.set_postfix(datapoints=produced, dps=f"{produced / elapsed:.0f}/s")
+        flush(final=True)  # the remaining rows form the last, shorter shard
+    finally:
+        bar.close()
+        if executor is not None:
+            executor.shutdown(wait=True, cancel_futures=True)
+
+    manifest["objects"] = summaries
+    manifest["cursor"] = {"object": len(meshes), "row": 0}
+    manifest["totals"] = _totals(manifest)
+    manifest["complete"] = True
+    write_json_atomic(out / MANIFEST_NAME, manifest)
+    shutil.rmtree(staging_dir, ignore_errors=True)
+    return manifest
+
+
+def format_summary(manifest: dict, seconds: float | None = None) -> str:
+    """The end-of-build table: one line per object, then the totals."""
+    lines = [f"{'object':<22} {'status':<8} {'poses':>5} {'grasps':>6} {'datapoints':>10} "
+             f"{'positive':>8}  reason"]
+    for o in manifest["objects"]:
+        rate = "" if o["positive_rate"] is None else f"{100 * o['positive_rate']:.1f}%"
+        lines.append(f"{o['name'][:22]:<22} {o['status']:<8} {o['poses']:>5} {o['grasps']:>6} "
+                     f"{o['datapoints']:>10} {rate:>8}  {o['reason'] or ''}")
+    t = manifest["totals"]
+    rate = "" if t["positive_rate"] is None else f"{100 * t['positive_rate']:.1f}%"
+    lines.append(f"{t['objects']} objects with data, {t['objects_skipped']} skipped; "
+                 f"{t['datapoints']} datapoints ({rate} positive) in {t['shards']} shards"
+                 + (f"; {seconds:.1f} s, {t['datapoints'] / seconds:.0f} datapoints/s"
+                    if seconds else ""))
+    return "\n".join(lines)

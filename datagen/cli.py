@@ -1,0 +1,136 @@
+"""The `datagen` command: build, stats, show, export (docs/cli.md)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="datagen", description="Generate Dex-Net 2.0 style grasp datasets from meshes."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    build = sub.add_parser("build", help="meshes -> labelled, sharded dataset (resumable)")
+    build.add_argument("--meshes", required=True, help="folder of mesh files (.obj .stl .ply ...)")
+    build.add_argument("--out", required=True, help="dataset folder to create or resume")
+    build.add_argument("--config", help="YAML file overriding any config value (docs/cli.md)")
+    build.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    build.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
+    build.add_argument("--max-objects", type=int, default=None, help="use the first N meshes only")
+    build.add_argument("--images-per-pose", type=int, default=None,
+                       help="rendered images per stable pose (default 50)")
+    build.add_argument("--grasps-per-object", type=int, default=None,
+                       help="antipodal grasps kept per object (default 100)")
+    build.add_argument("--rows-per-shard", type=int, default=None, help="rows per HDF5 shard")
+    build.add_argument("--quiet", action="store_true", help="no progress bar or summary table")
+
+    stats = sub.add_parser("stats", help="counts, label balance, per-object summary")
+    stats.add_argument("dataset")
+    stats.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    show = sub.add_parser("show", help="montage of crops with label, robust quality and z")
+    show.add_argument("dataset")
+    show.add_argument("--out", required=True, help="PNG file to write")
+    show.add_argument("-n", type=int, default=64, help="number of crops (default 64)")
+    show.add_argument("--seed", type=int, default=0)
+
+    export = sub.add_parser("export", help="write the dataset in another layout")
+    export.add_argument("dataset")
+    export.add_argument("--format", choices=["dexnet"], required=True)
+    export.add_argument("--out", required=True, help="new folder for the exported dataset")
+    return parser
+
+
+def _overrides(args) -> dict:
+    values: dict = {}
+    if args.seed is not None:
+        values["seed"] = args.seed
+    if args.max_objects is not None:
+        values["max_objects"] = args.max_objects
+    if args.images_per_pose is not None:
+        values.setdefault("render", {})["images_per_pose"] = args.images_per_pose
+    if args.grasps_per_object is not None:
+        values.setdefault("grasps", {})["target_num_grasps"] = args.grasps_per_object
+    if args.rows_per_shard is not None:
+        values.setdefault("shards", {})["rows_per_shard"] = args.rows_per_shard
+    return values
+
+
+def _check_positive(name: str, value: int | None, allow_zero: bool = False) -> None:
+    if value is not None and (value < 0 or (value == 0 and not allow_zero)):
+        raise ValueError(f"{name} {value}: give a positive number.")
+
+
+def _build(args) -> int:
+    from .build import build_dataset, format_summary
+    from .config import load_config
+
+    _check_positive("--workers", args.workers)
+    _check_positive("--images-per-pose", args.images_per_pose)
+    _check_positive("--grasps-per-object", args.grasps_per_object)
+    _check_positive("--rows-per-shard", args.rows_per_shard)
+    _check_positive("--max-objects", args.max_objects, allow_zero=True)
+    config = load_config(args.config, _overrides(args))
+    start = time.perf_counter()
+    try:
+        manifest = build_dataset(args.meshes, args.out, config, workers=args.workers,
+                                 progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the shards written so far are kept in {args.out}; run the same "
+              "command again to resume.", file=sys.stderr)
+        return 130
+    if not args.quiet:
+        print(format_summary(manifest, time.perf_counter() - start))
+    if manifest["totals"]["datapoints"] == 0:
+        print(f"no object in {args.meshes} produced datapoints; see the reasons above.",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def _stats(args) -> int:
+    from .inspect import dataset_stats, format_stats
+
+    stats = dataset_stats(args.dataset)
+    print(json.dumps(stats, indent=2) if args.json else format_stats(stats))
+    return 0
+
+
+def _show(args) -> int:
+    from .inspect import show_montage
+
+    _check_positive("-n", args.n)
+    show_montage(args.dataset, args.out, n=args.n, seed=args.seed)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _export(args) -> int:
+    from .export import export_dexnet
+
+    summary = export_dexnet(args.dataset, args.out)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .build import BuildError
+    from .config import ConfigError
+    from .shards import DatasetError
+
+    args = _parser().parse_args(argv)
+    handlers = {"build": _build, "stats": _stats, "show": _show, "export": _export}
+    try:
+        return handlers[args.command](args)
+    except (BuildError, ConfigError, DatasetError, FileNotFoundError, ValueError) as exc:
+        print(f"datagen {args.command}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

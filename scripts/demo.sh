@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Set up (if needed), build a small dataset from the bundled meshes, train a GQ-CNN on it and
+# evaluate it. Everything lands in data/demo and runs/demo; run it again to resume.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+export PATH="$PWD/.venv/bin:$PATH"
+datagen build --meshes meshes --out data/demo --max-objects 6 --images-per-pose 10
+datagen stats data/demo
+datagen show data/demo --out data/demo/montage.png
+train fit --data data/demo --split object --arch improved --aug all --steps 300 --out runs/demo
+train eval runs/demo

@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Installs what graspforge needs into ./.venv (idempotent): the system libraries open3d loads at
+# import, the CPU build of PyTorch, then graspforge itself with its test extras.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+need_libs=()
+ldconfig -p | grep -q 'libusb-1.0.so' || need_libs+=(libusb-1.0-0)
+ldconfig -p | grep -q 'libgomp.so' || need_libs+=(libgomp1)
+if [ ${#need_libs[@]} -gt 0 ]; then
+  echo "setup: installing system libraries for open3d: ${need_libs[*]}"
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_libs[@]}" >/dev/null
+fi
+
+PYTHON=${PYTHON:-python3}
+"$PYTHON" -c 'import sys; assert sys.version_info >= (3, 11), "graspforge needs Python >= 3.11"'
+if [ ! -x .venv/bin/python ]; then
+  echo "setup: creating .venv"
+  "$PYTHON" -m venv .venv
+fi
+PIP=".venv/bin/python -m pip"
+# The CPU build first: a bare torch requirement could pull a multi-GB CUDA build.
+if ! .venv/bin/python -c 'import torch' 2>/dev/null; then
+  echo "setup: installing torch 2.13.0 (CPU)"
+  $PIP install -q torch==2.13.0
+fi
+if ! .venv/bin/python -c 'import datagen, train, open3d, fcl, manifold3d, pytest' 2>/dev/null \
+   || [ pyproject.toml -nt .venv/.graspforge-installed ]; then
+  echo "setup: installing graspforge and its dependencies"
+  $PIP install -q -e ".[test]"
+  touch .venv/.graspforge-installed
+fi
+.venv/bin/python -c 'import open3d' >/dev/null
