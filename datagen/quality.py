@@ -1,0 +1,275 @@
+"""Grasp quality: Ferrari-Canny L1 epsilon with soft fingers, and its robust (Monte-Carlo) mean.
+
+The metric follows Dex-Net's definition (REFERENCE.md): friction-pyramid wrenches of the two jaw
+contacts, scaled by the normal-force factor, plus soft-finger torsion columns; epsilon is the
+distance from the origin to the boundary of their convex hull, 0 unless the origin is strictly
+inside. Robust quality averages epsilon over perturbations of grasp pose, object pose and friction.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError
+from scipy.special import ndtr, ndtri
+
+from datagen.config import QualityConfig
+from datagen.raycast import MeshRaycaster, jaw_contacts
+
+# Qhull options: "Qt" (triangulated output; scipy always adds it) and "Qx" (exact pre-merges, the
+# qhull default above 4-D) keep facet hyperplanes exact under near-coplanar wrenches. "Qz"/"Qc"
+# from scipy's default set are dropped: they only matter for co-spherical input and coplanar
+# point bookkeeping, which epsilon never reads.
+QHULL_OPTIONS = "Qt Qx"
+# The origin counts as strictly inside only if it is this far (wrench units) inside every facet;
+# qhull's own round-off on wrenches of magnitude <= ~100 is ~1e-12, so 1e-9 separates a real
+# interior from "on the boundary" without touching any epsilon that could reach a label threshold.
+INSIDE_TOL = 1e-9
+
+
+def tangent_basis(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An orthonormal tangent pair for each unit normal (Duff et al. 2017, branch-free).
+
+    normals : (..., 3) unit vectors. Returns t1, t2 : (..., 3) with (t1, t2, n) right-handed.
+    The pyramid's rotation about n is a free choice (REFERENCE.md); this one is continuous
+    except at n_z = 0 crossings and needs no per-row branching.
+    """
+    nx, ny, nz = normals[..., 0], normals[..., 1], normals[..., 2]
+    sign = np.where(nz >= 0.0, 1.0, -1.0)
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    t1 = np.stack([1.0 + sign * nx * nx * a, sign * b, -sign * nx], axis=-1)
+    t2 = np.stack([b, sign + ny * ny * a, -ny], axis=-1)
+    return t1, t2
+
+
+def grasp_wrenches(
+    contacts: np.ndarray,
+    normals_in: np.ndarray,
+    center_of_mass: np.ndarray,
+    friction_coef,
+    num_cone_faces: int = 8,
+    torque_scaling: float = 1000.0,
+    soft_fingers: bool = True,
+    finger_radius: float = 0.01,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Wrench columns of m two-jaw grasps, fully vectorised.
+
+    contacts : (m, 2, 3) metres; normals_in : (m, 2, 3) unit inward surface normals;
+    center_of_mass : (3,) metres; friction_coef : (m,) or scalar.
+    The closing direction of contact 0 is unit(c1 - c0), of contact 1 unit(c0 - c1).
+    Per contact, num_cone_faces pyramid edges f = s (n + mu (cos t_j t1 + sin t_j t2)) with
+    s = max(closing . n, 0) give columns [f; torque_scaling (p - com) x f]; soft fingers add
+    [0; +-pi r^2 mu s n torque_scaling].
+    Returns wrenches : (m, 6, 2 * num_cone_faces (+ 4 with soft fingers)) in N and
+    torque_scaling * N m, and grips : (m,) bool, False where a contact slips (closing direction
+    outside its friction cone, angle to n > atan(mu)) or the contacts coincide; those rows'
+    quality is 0 by definition.
+    """
+    contacts = np.asarray(contacts, dtype=np.float64).reshape(-1, 2, 3)
+    normals_in = np.asarray(normals_in, dtype=np.float64).reshape(-1, 2, 3)
+    m = len(contacts)
+    mu = np.broadcast_to(np.asarray(friction_coef, dtype=np.float64), (m,))
+    com = np.asarray(center_of_mass, dtype=np.float64).reshape(3)
+
+    chord = contacts[:, 1] - contacts[:, 0]
+    length = np.linalg.norm(chord, axis=1)
+    distinct = length > 0.0
+    unit = chord / np.where(distinct, length, 1.0)[:, None]
+    closing = np.stack([unit, -unit], axis=1)  # (m, 2, 3)
+    cos_angle = np.einsum("mki,mki->mk", closing, normals_in)
+    s = np.maximum(cos_angle, 0.0)  # (m, 2) normal-force factor
+    # Inside the cone iff angle <= atan(mu), i.e. cos(angle) >= 1 / sqrt(1 + mu^2).
+    in_cone = cos_angle >= 1.0 / np.sqrt(1.0 + mu * mu)[:, None]
+    grips = distinct & in_cone.all(axis=1)
+
+    t1, t2 = tangent_basis(normals_in)  # (m, 2, 3) each
+    theta = 2.0 * np.pi * np.arange(num_cone_faces) / num_cone_faces
+    tangential = (
+        np.cos(theta)[None, None, :, None] * t1[:, :, None, :]
+        + np.sin(theta)[None, None, :, None] * t2[:, :, None, :]
+    )  # (m, 2, K, 3)
+    forces = s[:, :, None, None] * (
+        normals_in[:, :, None, :] + mu[:, None, None, None] * tangential
+    )
+    arms = (contacts - com)[:, :, None, :]
+    torques = torque_scaling * np.cross(np.broadcast_to(arms, forces.shape), forces)
+    columns = np.concatenate([forces, torques], axis=-1).reshape(m, 2 * num_cone_faces, 6)
+    if soft_fingers:
+        torsion = (np.pi * finger_radius**2 * torque_scaling) * (mu[:, None] * s)
+        spin = torsion[:, :, None, None] * normals_in[:, :, None, :] * np.array([1.0, -1.0])[
+            None, None, :, None
+        ]  # (m, 2, 2, 3)
+        soft = np.concatenate([np.zeros_like(spin), spin], axis=-1).reshape(m, 4, 6)
+        columns = np.concatenate([columns, soft], axis=1)
+    return columns.transpose(0, 2, 1), grips
+
+
+def hull_epsilon(points: np.ndarray, inside_tol: float = INSIDE_TOL) -> float:
+    """Distance from the origin to the boundary of conv(points), 0 unless strictly inside.
+
+    points : (k, 6) wrenches. One qhull call (options QHULL_OPTIONS); facet equations are
+    [unit outward normal, offset] with normal . x + offset <= 0 inside, so the origin is inside
+    iff every offset < -inside_tol and its distance to the boundary is min(-offset). A flat
+    (lower-dimensional) wrench set cannot contain a 6-D ball: qhull's error there means 0.
+    """
+    try:
+        offsets = ConvexHull(points, qhull_options=QHULL_OPTIONS).equations[:, -1]
+    except QhullError:
+        return 0.0
+    worst = offsets.max()
+    return float(-worst) if worst < -inside_tol else 0.0
+
+
+def ferrari_canny_l1_batch(
+    contacts: np.ndarray,
+    normals_in: np.ndarray,
+    center_of_mass: np.ndarray,
+    friction_coef,
+    num_cone_faces: int = 8,
+    torque_scaling: float = 1000.0,
+    soft_fingers: bool = True,
+    finger_radius: float = 0.01,
+) -> np.ndarray:
+    """Ferrari-Canny L1 epsilon of m grasps: (m,) float64, 0 where a contact slips.
+
+    Arguments as `grasp_wrenches`. Wrenches are built for all rows at once; then one convex
+    hull per gripping row (`hull_epsilon`).
+    """
+    wrenches, grips = grasp_wrenches(
+        contacts,
+        normals_in,
+        center_of_mass,
+        friction_coef,
+        num_cone_faces=num_cone_faces,
+        torque_scaling=torque_scaling,
+        soft_fingers=soft_fingers,
+        finger_radius=finger_radius,
+    )
+    points = np.ascontiguousarray(wrenches.transpose(0, 2, 1))
+    epsilon = np.zeros(len(points))
+    for i in np.flatnonzero(grips):
+        epsilon[i] = hull_epsilon(points[i])
+    return epsilon
+
+
+def ferrari_canny_l1(
+    contacts: np.ndarray,
+    normals_in: np.ndarray,
+    center_of_mass: np.ndarray,
+    friction_coef: float,
+    num_cone_faces: int = 8,
+    torque_scaling: float = 1000.0,
+    soft_fingers: bool = True,
+    finger_radius: float = 0.01,
+) -> float:
+    """Ferrari-Canny L1 epsilon of one grasp; contacts, normals_in (2, 3). See the batch form."""
+    return float(
+        ferrari_canny_l1_batch(
+            np.asarray(contacts)[None],
+            np.asarray(normals_in)[None],
+            center_of_mass,
+            friction_coef,
+            num_cone_faces=num_cone_faces,
+            torque_scaling=torque_scaling,
+            soft_fingers=soft_fingers,
+            finger_radius=finger_radius,
+        )[0]
+    )
+
+
+def rotation_minus_identity(rotvecs: np.ndarray) -> np.ndarray:
+    """R - I for rotation vectors (..., 3) (Rodrigues), exactly 0 for a zero vector.
+
+    Returning R - I rather than R keeps x + (R - I) x bit-identical to x when nothing rotates.
+    """
+    theta = np.linalg.norm(rotvecs, axis=-1)
+    x, y, z = rotvecs[..., 0], rotvecs[..., 1], rotvecs[..., 2]
+    zero = np.zeros_like(x)
+    skew = np.stack(
+        [np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1), np.stack([-y, x, zero], -1)],
+        axis=-2,
+    )
+    sin_term = np.sinc(theta / np.pi)  # sin(theta) / theta
+    cos_term = 0.5 * np.sinc(theta / (2.0 * np.pi)) ** 2  # (1 - cos theta) / theta^2
+    return sin_term[..., None, None] * skew + cos_term[..., None, None] * (skew @ skew)
+
+
+def truncated_normal(
+    rng: np.random.Generator, mean: float, std: float, low: float, high: float, size
+) -> np.ndarray:
+    """Draws from N(mean, std^2) truncated to [low, high] by inverse CDF (one uniform each)."""
+    u = rng.random(size)
+    if std == 0.0:
+        return np.full(size, float(np.clip(mean, low, high)))
+    lo, hi = ndtr((low - mean) / std), ndtr((high - mean) / std)
+    return np.clip(mean + std * ndtri(lo + u * (hi - lo)), low, high)
+
+
+def robust_quality(
+    caster: MeshRaycaster,
+    centers: np.ndarray,
+    axes: np.ndarray,
+    center_of_mass: np.ndarray,
+    config: QualityConfig,
+    max_width: float,
+    finger_radius: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Robust and nominal Ferrari-Canny epsilon of n parallel-jaw grasps on one object.
+
+    centers : (n, 3) metres, axes : (n, 3) unit jaw axes, center_of_mass : (3,) metres, all in
+    the object frame; max_width, finger_radius : metres.
+    quality : (n,) epsilon at the nominal pose with config.friction_coef.
+    robust : (n,) mean over config.num_samples perturbations, each drawing
+      grasp centre + N(0, sigma_grasp_trans^2 I), axis rotated by exp(N(0, sigma_grasp_rot^2 I)),
+      object pose (R, t) = (exp(N(0, sigma_obj_rot^2 I)), N(0, sigma_obj_trans^2 I)) about the
+      centre of mass, applied to the grasp as its inverse (x -> com + R^T (x - com - t)),
+      friction N(friction_mean, friction_std^2) truncated to [0, 1].
+    Contacts are re-found with `jaw_contacts` in one ray cast over all n * (num_samples + 1)
+    grasps; a sample whose contacts are not found scores 0. Draws come from rng in a fixed
+    order, so a fixed seed gives fixed labels.
+    """
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
+    com = np.asarray(center_of_mass, dtype=np.float64).reshape(3)
+    n, k = len(centers), config.num_samples
+    shape = (n, k, 3)
+
+    grasp_shift = config.sigma_grasp_trans * rng.standard_normal(shape)
+    grasp_turn = rotation_minus_identity(config.sigma_grasp_rot * rng.standard_normal(shape))
+    obj_turn = rotation_minus_identity(config.sigma_obj_rot * rng.standard_normal(shape))
+    obj_shift = config.sigma_obj_trans * rng.standard_normal(shape)
+    friction = truncated_normal(
+        rng, config.friction_mean, config.friction_std, 0.0, 1.0, (n, k)
+    )
+
+    # The grasp in the perturbed world, then brought into the object frame by the inverse object
+    # pose; written as x + (R^T - I) x so a zero perturbation reproduces the nominal grasp exactly.
+    world_center = centers[:, None, :] + grasp_shift
+    world_axis = axes[:, None, :] + np.einsum("nkij,nj->nki", grasp_turn, axes)
+    obj_turn_t = obj_turn.swapaxes(-1, -2)  # R^T - I
+    offset = world_center - com - obj_shift
+    sample_center = world_center - obj_shift + np.einsum("nkij,nkj->nki", obj_turn_t, offset)
+    # Rotations keep the axes unit to round-off; jaw_contacts normalises the ray directions.
+    sample_axis = world_axis + np.einsum("nkij,nkj->nki", obj_turn_t, world_axis)
+
+    all_centers = np.concatenate([centers, sample_center.reshape(-1, 3)])
+    all_axes = np.concatenate([axes, sample_axis.reshape(-1, 3)])
+    all_friction = np.concatenate(
+        [np.full(n, config.friction_coef), friction.reshape(-1)]
+    )
+    contacts, normals_in, found = jaw_contacts(caster, all_centers, all_axes, max_width)
+    epsilon = np.zeros(len(all_centers))
+    epsilon[found] = ferrari_canny_l1_batch(
+        contacts[found],
+        normals_in[found],
+        com,
+        all_friction[found],
+        num_cone_faces=config.num_cone_faces,
+        torque_scaling=config.torque_scaling,
+        soft_fingers=config.soft_fingers,
+        finger_radius=finger_radius,
+    )
+    quality = epsilon[:n]
+    robust = epsilon[n:].reshape(n, k).mean(axis=1)
+    return robust, quality

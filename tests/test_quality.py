@@ -1,0 +1,308 @@
+"""Ferrari-Canny L1 epsilon and robust quality against known answers and a slow QP reference."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.optimize import nnls
+from scipy.spatial import ConvexHull
+
+from datagen.config import QualityConfig
+from datagen.quality import (
+    ferrari_canny_l1,
+    ferrari_canny_l1_batch,
+    grasp_wrenches,
+    robust_quality,
+)
+from datagen.raycast import MeshRaycaster
+
+# --- the slow reference, written the way Dex-Net computes it ---------------------------------
+
+
+def reference_wrenches(contacts, normals_in, com, mu, ts, soft, radius, faces=8):
+    """(6, k) wrench columns, one contact and one pyramid edge at a time; torsion columns last."""
+    columns, torsion = [], []
+    for i in range(2):
+        p, n = contacts[i], normals_in[i]
+        closing = contacts[1 - i] - p
+        closing = closing / np.linalg.norm(closing)
+        # The same pyramid orientation as the module (Duff et al. 2017); the choice is free.
+        sign = 1.0 if n[2] >= 0.0 else -1.0
+        a = -1.0 / (sign + n[2])
+        b = n[0] * n[1] * a
+        t1 = np.array([1.0 + sign * n[0] ** 2 * a, sign * b, -sign * n[0]])
+        t2 = np.array([b, sign + n[1] ** 2 * a, -n[1]])
+        s = max(float(closing @ n), 0.0)
+        for j in range(faces):
+            angle = 2.0 * np.pi * j / faces
+            f = s * (n + mu * (np.cos(angle) * t1 + np.sin(angle) * t2))
+            columns.append(np.concatenate([f, ts * np.cross(p - com, f)]))
+        if soft:
+            for direction in (1.0, -1.0):
+                torsion.append(np.concatenate([np.zeros(3), direction * np.pi * radius**2 * mu * s * n * ts]))
+    return np.array(columns + torsion).T
+
+
+def min_norm_in_hull(columns):
+    """Distance from the origin to conv(columns (d, k)): the QP min |G a|, a >= 0, sum a = 1.
+
+    Solved exactly as the non-negative least squares min |[G; 1] b - [0; 1]|, b >= 0, whose
+    solution is b = a* / (1 + d^2): for a fixed total t = sum b the cost is t^2 d^2 + (1 - t)^2.
+    """
+    d, k = columns.shape
+    system = np.vstack([columns, np.ones((1, k))])
+    target = np.zeros(d + 1)
+    target[-1] = 1.0
+    b, _ = nnls(system, target, maxiter=50 * k)
+    return float(np.linalg.norm(columns @ b) / b.sum())
+
+
+def reference_epsilon(contacts, normals_in, com, mu, ts=1000.0, soft=True, radius=0.01):
+    chord = (contacts[1] - contacts[0]) / np.linalg.norm(contacts[1] - contacts[0])
+    for i, closing in enumerate((chord, -chord)):
+        if np.degrees(np.arccos(np.clip(closing @ normals_in[i], -1, 1))) > np.degrees(np.arctan(mu)):
+            return 0.0  # slips
+    columns = reference_wrenches(contacts, normals_in, com, mu, ts, soft, radius)
+    if np.linalg.matrix_rank(columns, tol=1e-9 * np.abs(columns).max()) < 6:
+        return 0.0  # a flat wrench set holds no 6-D ball
+    if min_norm_in_hull(columns) > 1e-9:
+        return 0.0  # origin outside
+    facets = ConvexHull(columns.T).simplices
+    distance = min(min_norm_in_hull(columns[:, facet]) for facet in facets)
+    return distance if distance > 1e-9 else 0.0  # origin on the boundary
+
+
+def random_rotation(rng):
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q
+
+
+def random_configurations(rng, count):
+    """Antipodal-ish contact pairs on spheres, boxes and free surfaces, in random poses."""
+    configs = []
+    for i in range(count):
+        kind = i % 3
+        if kind == 0:  # sphere: the chord makes angle phi/2 with both normals
+            radius = rng.uniform(0.01, 0.03)
+            phi = rng.uniform(0.0, 1.6)
+            p0 = np.array([-radius, 0.0, 0.0])
+            p1 = radius * np.array([np.cos(phi), np.sin(phi), 0.0])
+            contacts = np.array([p0, p1])
+            normals = -contacts / radius
+        elif kind == 1:  # box: opposite faces, random offsets on each face
+            half = rng.uniform(0.01, 0.03)
+            yz = rng.uniform(-0.015, 0.015, size=(2, 2))
+            contacts = np.array([[-half, *yz[0]], [half, *yz[1]]])
+            normals = np.array([[1.0, 0, 0], [-1.0, 0, 0]])
+        else:  # free surface: normals tilted from the chord by up to ~45 degrees
+            contacts = np.array([[-0.02, 0, 0], [0.02, 0, 0]]) + rng.normal(0, 0.004, (2, 3))
+            chord = (contacts[1] - contacts[0]) / np.linalg.norm(contacts[1] - contacts[0])
+            normals = np.array([chord, -chord]) + rng.normal(0, 0.4, (2, 3))
+            normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        rotation, shift = random_rotation(rng), rng.normal(0, 0.01, 3)
+        com = rng.normal(0, 0.004, 3)
+        mu = rng.uniform(0.1, 1.0)
+        configs.append((contacts @ rotation.T + shift, normals @ rotation.T, com @ rotation.T + shift, mu))
+    return configs
+
+
+def test_matches_qp_per_facet_reference():
+    rng = np.random.default_rng(7)
+    configs = random_configurations(rng, 240)
+    expected = np.array([reference_epsilon(*c) for c in configs])
+    got = np.array([ferrari_canny_l1(c, n, com, mu) for c, n, com, mu in configs])
+    assert np.array_equal(got == 0.0, expected == 0.0)
+    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=0.0)
+    # Both outcomes must be well represented or the comparison proves little.
+    assert 60 < np.count_nonzero(expected) < 220
+
+
+def test_matches_reference_without_soft_fingers_and_other_scalings():
+    rng = np.random.default_rng(11)
+    for contacts, normals, com, mu in random_configurations(rng, 30):
+        ts = rng.choice([1.0, 50.0, 1000.0])
+        for soft in (True, False):
+            expected = reference_epsilon(contacts, normals, com, mu, ts=ts, soft=soft, radius=0.02)
+            got = ferrari_canny_l1(
+                contacts, normals, com, mu, torque_scaling=ts, soft_fingers=soft, finger_radius=0.02
+            )
+            assert got == pytest.approx(expected, rel=1e-6, abs=0.0)
+            if not soft:
+                # Two point contacts cannot resist torsion about their chord.
+                assert got == 0.0
+
+
+# --- known answers on a cube ------------------------------------------------------------------
+
+HALF = 0.02  # a 4 cm cube centred at its centre of mass
+FACE_CONTACTS = np.array([[-HALF, 0.0, 0.0], [HALF, 0.0, 0.0]])
+FACE_NORMALS = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+
+
+@pytest.mark.parametrize("mu", [0.3, 0.5, 0.8])
+@pytest.mark.parametrize("radius", [0.01, 0.05])
+def test_cube_face_centres_closed_form(mu, radius):
+    # With torque_scaling * HALF = 1 the wrenches split into orthogonal parts: the soft-finger
+    # segment [-sigma, sigma] on the torsion axis, and two octagons (circumradius mu sqrt 2) at
+    # f_x = +-1 in orthogonal planes. The inradius of such a free sum satisfies
+    # 1/eps^2 = 1/sigma^2 + 1 + 4 / (mu sqrt2 cos(pi/8))^2 (maximum norm over its polar).
+    ts = 1.0 / HALF
+    sigma = np.pi * radius**2 * mu * ts
+    expected = (1.0 / sigma**2 + 1.0 + 2.0 / (mu * np.cos(np.pi / 8)) ** 2) ** -0.5
+    got = ferrari_canny_l1(FACE_CONTACTS, FACE_NORMALS, np.zeros(3), mu, torque_scaling=ts, finger_radius=radius)
+    assert got == pytest.approx(expected, rel=1e-9)
+
+
+def test_cube_hard_fingers_have_no_torsion_resistance():
+    assert ferrari_canny_l1(FACE_CONTACTS, FACE_NORMALS, np.zeros(3), 0.5, soft_fingers=False) == 0.0
+
+
+def test_outside_friction_cone_scores_zero():
+    # Tilt both normals by 20 degrees: inside the cone for mu = 0.5 (26.6 deg), outside for 0.3.
+    tilt = np.radians(20.0)
+    normals = np.array([[np.cos(tilt), np.sin(tilt), 0.0], [-np.cos(tilt), np.sin(tilt), 0.0]])
+    assert ferrari_canny_l1(FACE_CONTACTS, normals, np.zeros(3), 0.5) > 0.0
+    assert ferrari_canny_l1(FACE_CONTACTS, normals, np.zeros(3), 0.3) == 0.0
+    # One contact slipping is enough.
+    normals[0] = [1.0, 0.0, 0.0]
+    assert ferrari_canny_l1(FACE_CONTACTS, normals, np.zeros(3), 0.3) == 0.0
+
+
+def test_off_centre_grasp_scores_lower():
+    centred = ferrari_canny_l1(FACE_CONTACTS, FACE_NORMALS, np.zeros(3), 0.5)
+    offsets = [0.002, 0.005, 0.01, 0.015]
+    scores = [
+        ferrari_canny_l1(FACE_CONTACTS + [0.0, 0.0, dz], FACE_NORMALS, np.zeros(3), 0.5) for dz in offsets
+    ]
+    assert centred > scores[0] and np.all(np.diff(scores) < 0.0)
+
+
+def test_batch_equals_scalar_and_wrench_layout():
+    rng = np.random.default_rng(3)
+    configs = random_configurations(rng, 40)
+    contacts = np.array([c[0] for c in configs])
+    normals = np.array([c[1] for c in configs])
+    mu = np.array([c[3] for c in configs])
+    com = configs[0][2]
+    batch = ferrari_canny_l1_batch(contacts, normals, com, mu)
+    scalar = [ferrari_canny_l1(contacts[i], normals[i], com, mu[i]) for i in range(len(mu))]
+    np.testing.assert_array_equal(batch, scalar)
+    wrenches, _ = grasp_wrenches(contacts, normals, com, mu)
+    assert wrenches.shape == (40, 6, 20)
+    for i in range(0, 40, 7):
+        ref = reference_wrenches(contacts[i], normals[i], com, mu[i], 1000.0, True, 0.01)
+        np.testing.assert_allclose(wrenches[i], ref, rtol=1e-12, atol=1e-12)
+    # A scalar friction broadcasts over the rows.
+    np.testing.assert_array_equal(
+        ferrari_canny_l1_batch(contacts, normals, com, 0.6),
+        ferrari_canny_l1_batch(contacts, normals, com, np.full(40, 0.6)),
+    )
+
+
+# --- robust quality ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def cube_grasps():
+    box = trimesh.creation.box([2 * HALF] * 3)
+    caster = MeshRaycaster.from_trimesh(box)
+    rng = np.random.default_rng(5)
+    n = 12
+    centers = rng.uniform(-0.008, 0.008, (n, 3)) * [0.2, 1.0, 1.0]  # jaws start outside the box
+    axes = np.array([1.0, 0.0, 0.0]) + rng.normal(0, 0.15, (n, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    return caster, centers, axes
+
+
+def test_robust_quality_deterministic_and_nominal(cube_grasps):
+    caster, centers, axes = cube_grasps
+    config = QualityConfig(num_samples=10)
+    runs = [
+        robust_quality(caster, centers, axes, np.zeros(3), config, 0.05, 0.01, np.random.default_rng(1))
+        for _ in range(2)
+    ]
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    robust, quality = runs[0]
+    # The nominal metric is the plain metric at the nominal contacts (the box faces).
+    from datagen.raycast import jaw_contacts
+
+    contacts, normals, found = jaw_contacts(caster, centers, axes, 0.05)
+    assert found.all()
+    np.testing.assert_allclose(quality, ferrari_canny_l1_batch(contacts, normals, np.zeros(3), 0.5), rtol=1e-12)
+    assert (quality > 0).sum() >= 6 and np.all(robust >= 0.0)
+    assert not np.allclose(robust, quality)  # perturbations matter at the release sigmas
+    other = robust_quality(caster, centers, axes, np.zeros(3), config, 0.05, 0.01, np.random.default_rng(2))[0]
+    assert not np.array_equal(other, robust)
+
+
+def test_robust_quality_without_perturbation_equals_quality(cube_grasps):
+    caster, centers, axes = cube_grasps
+    config = QualityConfig(
+        num_samples=5,
+        sigma_grasp_trans=0.0,
+        sigma_grasp_rot=0.0,
+        sigma_obj_trans=0.0,
+        sigma_obj_rot=0.0,
+        friction_mean=0.6,
+        friction_std=0.0,
+        friction_coef=0.6,
+    )
+    robust, quality = robust_quality(caster, centers, axes, np.zeros(3), config, 0.05, 0.01, np.random.default_rng(0))
+    assert np.count_nonzero(quality) >= 6
+    np.testing.assert_allclose(robust, quality, rtol=1e-12, atol=0.0)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("sigma_grasp_trans", 0.003),
+        ("sigma_grasp_rot", 0.05),
+        ("sigma_obj_trans", 0.003),
+        ("sigma_obj_rot", 0.05),
+        ("friction_std", 0.2),
+    ],
+)
+def test_each_perturbation_has_an_effect(cube_grasps, field, value):
+    caster, centers, axes = cube_grasps
+    still = QualityConfig(
+        num_samples=4,
+        sigma_grasp_trans=0.0,
+        sigma_grasp_rot=0.0,
+        sigma_obj_trans=0.0,
+        sigma_obj_rot=0.0,
+        friction_std=0.0,
+    )
+    moved = dataclasses.replace(still, **{field: value})
+    base = robust_quality(caster, centers, axes, np.zeros(3), still, 0.05, 0.01, np.random.default_rng(0))[0]
+    robust = robust_quality(caster, centers, axes, np.zeros(3), moved, 0.05, 0.01, np.random.default_rng(0))[0]
+    assert np.abs(robust - base).max() > 1e-4
+
+
+def test_grasps_that_miss_score_zero(cube_grasps):
+    caster, centers, axes = cube_grasps
+    # Jaws closing beside the cube, and jaws starting inside it (width smaller than the cube).
+    beside = centers + np.array([0.0, 0.1, 0.0])
+    robust, quality = robust_quality(caster, beside, axes, np.zeros(3), QualityConfig(num_samples=3), 0.05, 0.01, np.random.default_rng(0))
+    assert np.all(robust == 0.0) and np.all(quality == 0.0)
+    robust, quality = robust_quality(caster, centers, axes, np.zeros(3), QualityConfig(num_samples=3), 0.02, 0.01, np.random.default_rng(0))
+    assert np.all(robust == 0.0) and np.all(quality == 0.0)
+
+
+def test_friction_draws_are_truncated_to_unit_interval(cube_grasps):
+    # With friction N(0.5, 3) most raw draws would fall outside [0, 1]; truncation keeps mu in
+    # range, so the robust value cannot exceed the best epsilon reachable with mu = 1.
+    caster, centers, axes = cube_grasps
+    config = QualityConfig(
+        num_samples=20, sigma_grasp_trans=0.0, sigma_grasp_rot=0.0, sigma_obj_trans=0.0, sigma_obj_rot=0.0, friction_std=3.0
+    )
+    robust, _ = robust_quality(caster, centers, axes, np.zeros(3), config, 0.05, 0.01, np.random.default_rng(0))
+    from datagen.raycast import jaw_contacts
+
+    contacts, normals, _ = jaw_contacts(caster, centers, axes, 0.05)
+    best = ferrari_canny_l1_batch(contacts, normals, np.zeros(3), 1.0)
+    assert np.all(robust <= best + 1e-12) and np.any(robust > 0.0)
