@@ -111,7 +111,7 @@ class CollisionChecker:
         self._request = fcl.CollisionRequest()
 
     def aligned(self, axes_table: np.ndarray) -> np.ndarray:
-        """(n,) bool: jaw axes (n, 3) in the table frame within table_alignment_deg of the table plane."""
+        """(n,) bool: table-frame jaw axes (n, 3) within table_alignment_deg of the table plane."""
         return np.abs(axes_table[:, 2]) <= np.sin(np.deg2rad(self.config.table_alignment_deg))
 
     def _hits_object(self, rotation: np.ndarray, translation: np.ndarray) -> bool:
@@ -133,7 +133,8 @@ class CollisionChecker:
         """
         n = len(grasps)
         R = np.asarray(T_obj_table, dtype=np.float64)[:3, :3]
-        t = np.asarray(T_obj_table, dtype=np.float64)[:3, 3] + [0.0, 0.0, self.config.table_clearance]
+        lift = [0.0, 0.0, self.config.table_clearance]
+        t = np.asarray(T_obj_table, dtype=np.float64)[:3, 3] + lift
         axes_table = grasps.axes @ R.T
         aligned = self.aligned(axes_table)
         free = np.zeros(n, dtype=bool)
@@ -144,8 +145,9 @@ class CollisionChecker:
         centres_table = grasps.centers[idx] @ R.T + t  # (m, 3)
         # Lowest point of each swept box: its centre's height minus its half extents projected
         # on z; the table is hit when that is below z = 0.
-        box_z = centres_table[:, None, None, 2] + np.einsum("mkj,bj->mkb", rot_table[..., 2, :], self.box_centres)
-        reach = np.einsum("mkj,bj->mkb", np.abs(rot_table[..., 2, :]), self.box_half)
+        rows_z = rot_table[..., 2, :]  # (m, k, 3): the table z of each gripper-frame axis
+        box_z = centres_table[:, None, None, 2] + np.einsum("mkj,bj->mkb", rows_z, self.box_centres)
+        reach = np.einsum("mkj,bj->mkb", np.abs(rows_z), self.box_half)
         clears_table = np.all(box_z - reach >= 0.0, axis=2)  # (m, k)
         # Gripper poses in the object frame, where the mesh BVH stays fixed.
         rot_obj = np.einsum("ji,mkjl->mkil", R, rot_table)

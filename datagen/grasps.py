@@ -1,4 +1,4 @@
-"""Antipodal parallel-jaw grasps on a mesh, sampled inside the friction cone and pruned for coverage.
+"""Antipodal parallel-jaw grasps on a mesh: sampled in the friction cone, pruned for coverage.
 
 Dex-Net 2.0's sampler (REFERENCE.md "Antipodal grasp sampling"): a surface point, a jaw axis
 drawn inside its friction cone, the second contact where the opposite jaw meets the surface;
@@ -77,7 +77,7 @@ def sample_surface(mesh, count: int, rng: np.random.Generator):
 
 
 def tangent_basis(normals: np.ndarray):
-    """Two unit tangents t1, t2 : (n, 3) with (t1, t2, normal) orthonormal, for unit normals (n, 3)."""
+    """Unit tangents t1, t2 : (n, 3) making (t1, t2, normal) orthonormal; normals (n, 3) unit."""
     # Cross with the world axis least aligned with each normal, so the cross is never near zero.
     helper = np.eye(3)[np.argmin(np.abs(normals), axis=1)]
     t1 = np.cross(normals, helper)

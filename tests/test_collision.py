@@ -194,7 +194,8 @@ def test_matches_a_stepwise_sweep_on_a_real_mesh():
     tip = checker.tip_depth
     finger = (GRIPPER.finger_thickness, GRIPPER.finger_breadth, GRIPPER.finger_length)
     finger_x = 0.5 * GRIPPER.max_width + 0.5 * GRIPPER.finger_thickness
-    palm = (GRIPPER.max_width + 2 * GRIPPER.finger_thickness, GRIPPER.palm_breadth, GRIPPER.palm_thickness)
+    palm_width = GRIPPER.max_width + 2 * GRIPPER.finger_thickness
+    palm = (palm_width, GRIPPER.palm_breadth, GRIPPER.palm_thickness)
     palm_z = tip - GRIPPER.finger_length - 0.5 * GRIPPER.palm_thickness
     gripper_mesh = trimesh.util.concatenate([
         box(finger, (-finger_x, 0.0, tip - 0.5 * GRIPPER.finger_length)),

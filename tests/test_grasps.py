@@ -170,8 +170,11 @@ def test_surface_samples_are_area_weighted():
     on_x = np.isclose(np.abs(points[:, 0]), 0.005)
     expected = 2 * 0.02 * 0.04 / box.area
     assert abs(on_x.mean() - expected) < 0.015
-    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", points, box.face_normals[face_index])),
-                               np.abs(box.face_normals[face_index]) @ (0.5 * box.extents), atol=1e-9)
+    # Each point lies in the plane of the face it was drawn from.
+    normals = box.face_normals[face_index]
+    np.testing.assert_allclose(
+        np.einsum("ij,ij->i", points, normals), np.abs(normals) @ (0.5 * box.extents), atol=1e-9
+    )
 
 
 def test_subset_and_len(sampled):
