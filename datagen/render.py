@@ -83,7 +83,7 @@ def table_depth(camera_poses: np.ndarray, intrinsics: np.ndarray, height: int, w
 def _bbox_pixels(bounds, T_obj_cam, intrinsics, height, width):
     """Pixel rectangle (r0, r1, c0, c1), inclusive, covering the projected bounding box."""
     lo, hi = np.asarray(bounds, dtype=np.float64)
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    corners = np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), axis=-1).reshape(8, 3)
     p = corners @ T_obj_cam[:3, :3].T + T_obj_cam[:3, 3]
     if np.any(p[:, 2] <= 1e-6):
         # The box reaches behind the camera: its projection is unbounded, cast every pixel.
@@ -111,7 +111,8 @@ def render_depth_batch(
     """Depth images of one object pose from several cameras, with one batched ray cast.
 
     caster : MeshRaycaster holding the mesh in object coordinates.
-    T_obj_table : (4, 4) object-to-table transform (stable pose, with the table offset composed).
+    T_obj_table : (4, 4) object-to-table transform: the stable pose with the object's table
+        offset composed.
     camera_poses : (n, 4, 4) camera-to-table; intrinsics : (n, 4) fx, fy, cx, cy in pixels.
     bounds : (2, 3) metres, the mesh's axis-aligned bounding box in object coordinates
         (trimesh's `mesh.bounds`); only pixels inside its projection are cast against the mesh.
@@ -128,7 +129,8 @@ def render_depth_batch(
     origins, directions, spans, blocks = [], [], [], []
     for i in range(n):
         T_cam_obj = T_table_obj @ camera_poses[i]  # camera frame -> object frame
-        r0, r1, c0, c1 = _bbox_pixels(bounds, np.linalg.inv(T_cam_obj), intrinsics[i], height, width)
+        T_obj_cam = np.linalg.inv(T_cam_obj)
+        r0, r1, c0, c1 = _bbox_pixels(bounds, T_obj_cam, intrinsics[i], height, width)
         if r1 < r0 or c1 < c0:
             continue  # the object is outside this image
         fx, fy, cx, cy = intrinsics[i]
@@ -172,7 +174,6 @@ def render_depth(
     bounds: np.ndarray,
 ) -> np.ndarray:
     """One depth image: (height, width) float32 metres; see `render_depth_batch`."""
-    return render_depth_batch(
-        caster, T_obj_table, camera_pose[None], np.asarray(intrinsics)[None], height, width,
-        bounds=bounds,
-    )[0]
+    poses = np.asarray(camera_pose)[None]
+    intrinsics = np.asarray(intrinsics)[None]
+    return render_depth_batch(caster, T_obj_table, poses, intrinsics, height, width, bounds=bounds)[0]

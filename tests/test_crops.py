@@ -41,10 +41,11 @@ def test_crop_samples_the_bilinear_image_on_the_rotated_grid(out_size):
     centers[0, :2] = [0.36, -0.36]  # projects 30 px from the corner: the crop runs off the image
     theta = rng.uniform(-np.pi, np.pi, k)
     axes = np.column_stack([np.cos(theta), np.sin(theta), np.zeros(k)])
-    images, z, hand = crop_grasps(depth, INTR, straight_down(0.7), centers, axes, 0.05, 96, out_size)
+    pose = straight_down(0.7)
+    images, z, hand = crop_grasps(depth, INTR, pose, centers, axes, 0.05, 96, out_size)
     assert images.shape == (k, out_size, out_size) and images.dtype == np.float32
 
-    rows, cols, _ = project(centers, straight_down(0.7), INTR)
+    rows, cols, _ = project(centers, pose, INTR)
     angle = -theta  # table y is image -rows, so a table angle theta is image angle -theta
     s = 96 / out_size
     off = (np.arange(out_size) - (out_size - 1) / 2) * s
@@ -65,7 +66,8 @@ def test_crop_at_full_resolution_and_zero_angle_returns_the_pixels():
     images, _, _ = crop_grasps(depth, INTR, straight_down(0.7), center, [[1.0, 0, 0]], 0.05, 96, 96)
     assert np.array_equal(images[0], depth[252:348, 252:348])
     # Jaw axis along +rows (table -y): output (i, j) is source (252 + j, 347 - i).
-    images, _, hand = crop_grasps(depth, INTR, straight_down(0.7), center, [[0, -1.0, 0]], 0.05, 96, 96)
+    down_rows = [[0, -1.0, 0]]
+    images, _, hand = crop_grasps(depth, INTR, straight_down(0.7), center, down_rows, 0.05, 96, 96)
     assert np.isclose(hand[0, 3], np.pi / 2)
     i, j = np.mgrid[0:96, 0:96]
     assert np.allclose(images[0], depth[252 + j, 347 - i], atol=1e-6)
@@ -78,10 +80,12 @@ def test_hand_pose_columns_match_the_projection():
     # Straight down from 0.7 m: camera (x, y, z) = (x, -y, 0.7 - z_table).
     assert np.allclose(z, [0.69, 0.68])
     assert np.allclose(hand[:, 0], [525 * -0.02 / 0.69 + 299.5, 299.5], atol=1e-4)
-    assert np.allclose(hand[:, 1], [525 * 0.01 / 0.69 + 299.5, 525 * -0.03 / 0.68 + 299.5], atol=1e-4)
+    cols = [525 * 0.01 / 0.69 + 299.5, 525 * -0.03 / 0.68 + 299.5]
+    assert np.allclose(hand[:, 1], cols, atol=1e-4)
     assert np.allclose(hand[:, 2], z)
     assert np.allclose(hand[:, 3], [-np.pi / 2, -np.pi / 4], atol=1e-6)
-    assert np.allclose(hand[:, 4], hand[:, 0] - 299.5) and np.allclose(hand[:, 5], hand[:, 1] - 299.5)
+    assert np.allclose(hand[:, 4], hand[:, 0] - 299.5)
+    assert np.allclose(hand[:, 5], hand[:, 1] - 299.5)
     assert np.allclose(hand[:, 6], 0.05 * 525 / z, rtol=1e-6)
 
 
@@ -120,7 +124,7 @@ def test_jaw_axis_of_a_rendered_bar_lies_along_the_crop_rows(bar_angle_deg):
         # 8 cm at z ~ 0.69 m is ~61 source px ~ 20 crop px tall; 1.5 cm is ~4 crop px wide.
         assert 18 <= np.ptp(i) + 1 <= 23 and 3 <= np.ptp(j) + 1 <= 6
         cov = np.cov(np.stack([j, i]).astype(float))
-        evals, evecs = np.linalg.eigh(cov)
+        _, evecs = np.linalg.eigh(cov)
         long_axis = evecs[:, 1]
         assert abs(long_axis[1]) > np.cos(np.radians(2.0))  # within 2 degrees of the rows
         assert abs(j.mean() - 15.5) < 1.0 and abs(i.mean() - 15.5) < 1.0
@@ -128,8 +132,9 @@ def test_jaw_axis_of_a_rendered_bar_lies_along_the_crop_rows(bar_angle_deg):
         # The +jaw side is +columns (pixels at the bar's edges blend to marker heights: skip them).
         assert np.sum(mj > 18) >= 3 and np.sum(mj < 13) == 0
         # The projected jaw axis angle agrees with a finite-difference projection.
-        r, c, _ = project(center + np.array([[0, 0, 0], [*0.001 * jaw]]).reshape(2, 3), pose, k)
-        assert np.isclose(np.angle(np.exp(1j * (hand[0, 3] - np.arctan2(r[1] - r[0], c[1] - c[0])))), 0.0, atol=1e-3)
+        r, c, _ = project(np.vstack([center, center + 0.001 * jaw]), pose, k)
+        expected = np.arctan2(r[1] - r[0], c[1] - c[0])
+        assert abs(np.angle(np.exp(1j * (hand[0, 3] - expected)))) < 1e-3
 
 
 def test_centre_of_a_crop_is_never_deeper_than_the_grasp_centre_plus_half_height():
@@ -141,7 +146,9 @@ def test_centre_of_a_crop_is_never_deeper_than_the_grasp_centre_plus_half_height
         T = on_table(box, rng.uniform(0, 2 * np.pi), *offset)
         depth = render_depth_batch(caster, T, pose[None], k[None], 600, 600, bounds=box.bounds)[0]
         # Grasp centres at mid-height, well inside the footprint, jaw axes in the table plane.
-        local = np.column_stack([rng.uniform(-0.015, 0.015, 30), rng.uniform(-0.01, 0.01, 30), np.zeros(30)])
+        local = np.column_stack(
+            [rng.uniform(-0.015, 0.015, 30), rng.uniform(-0.01, 0.01, 30), np.zeros(30)]
+        )
         centers = local @ T[:3, :3].T + T[:3, 3]
         theta = rng.uniform(0, 2 * np.pi, 30)
         axes = np.column_stack([np.cos(theta), np.sin(theta), np.zeros(30)])

@@ -1,7 +1,6 @@
 """Depth rendering: exact depths of known scenes, bbox-restricted casting, camera sampling."""
 
 import numpy as np
-import pytest
 import trimesh
 
 from datagen.config import RenderConfig
