@@ -77,6 +77,7 @@ def test_hand_pose_columns_match_the_projection():
     centers = np.array([[0.01, 0.02, 0.01], [-0.03, 0.0, 0.02]])
     axes = np.array([[0.0, 1.0, 0.0], [1.0, 1.0, 0.0]])
     _, z, hand = crop_grasps(ramp(), INTR, straight_down(0.7), centers, axes, 0.05)
+    assert z.dtype == np.float32 and hand.dtype == np.float32 and hand.shape == (2, 7)
     # Straight down from 0.7 m: camera (x, y, z) = (x, -y, 0.7 - z_table).
     assert np.allclose(z, [0.69, 0.68])
     assert np.allclose(hand[:, 0], [525 * -0.02 / 0.69 + 299.5, 299.5], atol=1e-4)
