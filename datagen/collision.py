@@ -78,7 +78,7 @@ class CollisionChecker:
     """Gripper-versus-object-and-table checks for one mesh, reused across its stable poses.
 
     mesh : trimesh.Trimesh in metres (object frame). tip_depth : metres the fingertips reach past
-    the grasp centre along the approach; default half the finger length (contacts mid-pad).
+    the grasp centre along the approach; default gripper.tip_depth.
     """
 
     def __init__(
@@ -93,7 +93,7 @@ class CollisionChecker:
         self._fcl = fcl
         self.gripper = gripper
         self.config = config
-        self.tip_depth = 0.5 * gripper.finger_length if tip_depth is None else tip_depth
+        self.tip_depth = gripper.tip_depth if tip_depth is None else tip_depth
         self.offsets = approach_offsets(config)
         self.box_centres, self.box_half = swept_gripper_boxes(
             gripper, config.approach_dist, self.tip_depth

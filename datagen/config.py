@@ -35,6 +35,7 @@ class GripperConfig:
     finger_thickness: float = 0.008  # metres, finger size along the jaw axis
     finger_breadth: float = 0.02  # metres, finger size across the jaw axis and approach
     finger_length: float = 0.03  # metres, finger size along the approach direction
+    tip_depth: float = 0.005  # metres the fingertips reach past the grasp centre (along approach)
     palm_thickness: float = 0.01  # metres, palm size along the approach direction
     palm_breadth: float = 0.02  # metres, palm size across the jaw axis
 

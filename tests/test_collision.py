@@ -16,7 +16,8 @@ from datagen.collision import (
 from datagen.config import GraspsConfig, GripperConfig
 from datagen.grasps import Grasps
 
-GRIPPER = GripperConfig()
+# Fingertips 1.5 cm past the grasp centre (contacts mid-pad): the geometry these cases are drawn for.
+GRIPPER = GripperConfig(tip_depth=0.015)
 CONFIG = GraspsConfig()
 
 
