@@ -123,8 +123,9 @@ def format_stats(stats: dict) -> str:
     lines = [
         f"dataset    {stats['dataset']}  ({'complete' if stats['complete'] else 'INCOMPLETE'})",
         f"datapoints {c['datapoints']:,} in {c['shards']} shards; objects {c['objects_ok']} ok, "
-        f"{c['objects_skipped']} skipped; {c['poses']:,} poses, {c['images']:,} images, "
-        f"{c['grasps']:,} grasps",
+        f"{c['objects_skipped']} skipped",
+        f"ids        {c['poses']:,} poses, {c['images']:,} images, {c['grasps']:,} grasps "
+        "with datapoints",
         f"labels     {lab['positives']:,} positive / {lab['negatives']:,} negative "
         f"({100 * lab['positive_rate']:.1f}% positive, threshold {stats['label_threshold']})",
     ]
