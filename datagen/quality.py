@@ -15,11 +15,15 @@ from scipy.special import ndtr, ndtri
 from datagen.config import QualityConfig
 from datagen.raycast import MeshRaycaster, jaw_contacts
 
-# Qhull options: "Qt" (triangulated output; scipy always adds it) and "Qx" (exact pre-merges, the
-# qhull default above 4-D) keep facet hyperplanes exact under near-coplanar wrenches. "Qz"/"Qc"
-# from scipy's default set are dropped: they only matter for co-spherical input and coplanar
-# point bookkeeping, which epsilon never reads.
-QHULL_OPTIONS = "Qt Qx"
+# Qhull options. "Q0" (no pre-merging) is 2-4x faster on these wrench sets, whose 8 pyramid
+# columns per contact are coplanar, and agrees with the merged hull to ~1e-8 relative. Without
+# merging qhull stops with a precision error (in our checks, never a wrong hull) on sets that
+# are degenerate to within round-off; those are retried with "Qx" (exact pre-merges, qhull's default above 4-D)
+# and "Q12" (accept the wide merges such sets can need instead of failing). "Qt" (triangulated
+# output) is always added by scipy. "QbB" must not be used: it rescales the equations.
+# Only when both fail is the set flat (lower-dimensional).
+QHULL_FAST = "Q0"
+QHULL_ROBUST = "Qt Qx Q12"
 # The origin counts as strictly inside only if it is this far (wrench units) inside every facet;
 # qhull's own round-off on wrenches of magnitude <= ~100 is ~1e-12, so 1e-9 separates a real
 # interior from "on the boundary" without touching any epsilon that could reach a label threshold.
@@ -107,15 +111,18 @@ def grasp_wrenches(
 def hull_epsilon(points: np.ndarray, inside_tol: float = INSIDE_TOL) -> float:
     """Distance from the origin to the boundary of conv(points), 0 unless strictly inside.
 
-    points : (k, 6) wrenches. One qhull call (options QHULL_OPTIONS); facet equations are
-    [unit outward normal, offset] with normal . x + offset <= 0 inside, so the origin is inside
-    iff every offset < -inside_tol and its distance to the boundary is min(-offset). A flat
-    (lower-dimensional) wrench set cannot contain a 6-D ball: qhull's error there means 0.
+    points : (k, 6) wrenches. One qhull call (QHULL_FAST, else QHULL_ROBUST); facet equations
+    are [unit outward normal, offset] with normal . x + offset <= 0 inside, so the origin is
+    inside iff every offset < -inside_tol and its distance to the boundary is min(-offset).
+    A flat (lower-dimensional) wrench set cannot contain a 6-D ball: qhull's error there means 0.
     """
     try:
-        offsets = ConvexHull(points, qhull_options=QHULL_OPTIONS).equations[:, -1]
+        offsets = ConvexHull(points, qhull_options=QHULL_FAST).equations[:, -1]
     except QhullError:
-        return 0.0
+        try:
+            offsets = ConvexHull(points, qhull_options=QHULL_ROBUST).equations[:, -1]
+        except QhullError:
+            return 0.0
     worst = offsets.max()
     return float(-worst) if worst < -inside_tol else 0.0
 
@@ -205,6 +212,46 @@ def truncated_normal(
     return np.clip(mean + std * ndtri(lo + u * (hi - lo)), low, high)
 
 
+def sample_perturbations(
+    centers: np.ndarray,
+    axes: np.ndarray,
+    center_of_mass: np.ndarray,
+    config: QualityConfig,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """config.num_samples perturbed copies of n grasps, in the object frame.
+
+    centers : (n, 3) metres, axes : (n, 3) unit, center_of_mass : (3,) metres.
+    Each sample draws grasp centre + N(0, sigma_grasp_trans^2 I), axis rotated by
+    exp(N(0, sigma_grasp_rot^2 I)), an object pose (R, t) = (exp(N(0, sigma_obj_rot^2 I)),
+    N(0, sigma_obj_trans^2 I)) about the centre of mass, applied to the grasp as its inverse
+    (x -> com + R^T (x - com - t)), and friction N(friction_mean, friction_std^2) truncated to
+    [0, 1]. Returns sample_centers, sample_axes : (n, k, 3) and friction : (n, k); draws come
+    from rng in a fixed order.
+    """
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
+    com = np.asarray(center_of_mass, dtype=np.float64).reshape(3)
+    shape = (len(centers), config.num_samples, 3)
+
+    grasp_shift = config.sigma_grasp_trans * rng.standard_normal(shape)
+    grasp_turn = rotation_minus_identity(config.sigma_grasp_rot * rng.standard_normal(shape))
+    obj_turn = rotation_minus_identity(config.sigma_obj_rot * rng.standard_normal(shape))
+    obj_shift = config.sigma_obj_trans * rng.standard_normal(shape)
+    friction = truncated_normal(rng, config.friction_mean, config.friction_std, 0.0, 1.0, shape[:2])
+
+    # The grasp in the perturbed world, then brought into the object frame by the inverse object
+    # pose; written as x + (R^T - I) x so a zero perturbation reproduces the nominal grasp exactly.
+    world_center = centers[:, None, :] + grasp_shift
+    world_axis = axes[:, None, :] + np.einsum("nkij,nj->nki", grasp_turn, axes)
+    obj_turn_t = obj_turn.swapaxes(-1, -2)  # R^T - I
+    offset = world_center - com - obj_shift
+    sample_centers = world_center - obj_shift + np.einsum("nkij,nkj->nki", obj_turn_t, offset)
+    # Rotations keep the axes unit to round-off; jaw_contacts normalises the ray directions.
+    sample_axes = world_axis + np.einsum("nkij,nkj->nki", obj_turn_t, world_axis)
+    return sample_centers, sample_axes, friction
+
+
 def robust_quality(
     caster: MeshRaycaster,
     centers: np.ndarray,
@@ -219,57 +266,34 @@ def robust_quality(
 
     centers : (n, 3) metres, axes : (n, 3) unit jaw axes, center_of_mass : (3,) metres, all in
     the object frame; max_width, finger_radius : metres.
-    quality : (n,) epsilon at the nominal pose with config.friction_coef.
-    robust : (n,) mean over config.num_samples perturbations, each drawing
-      grasp centre + N(0, sigma_grasp_trans^2 I), axis rotated by exp(N(0, sigma_grasp_rot^2 I)),
-      object pose (R, t) = (exp(N(0, sigma_obj_rot^2 I)), N(0, sigma_obj_trans^2 I)) about the
-      centre of mass, applied to the grasp as its inverse (x -> com + R^T (x - com - t)),
-      friction N(friction_mean, friction_std^2) truncated to [0, 1].
-    Contacts are re-found with `jaw_contacts` in one ray cast over all n * (num_samples + 1)
-    grasps; a sample whose contacts are not found scores 0. Draws come from rng in a fixed
-    order, so a fixed seed gives fixed labels.
+    Returns robust : (n,) the mean epsilon over the config.num_samples perturbations of
+    `sample_perturbations`, and quality : (n,) epsilon at the nominal pose with
+    config.friction_coef. Contacts are found with `jaw_contacts` in one ray cast over all
+    n * (num_samples + 1) grasps; a sample whose contacts are not found scores 0.
+    A fixed rng seed gives fixed labels.
     """
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
     axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
-    com = np.asarray(center_of_mass, dtype=np.float64).reshape(3)
     n, k = len(centers), config.num_samples
-    shape = (n, k, 3)
-
-    grasp_shift = config.sigma_grasp_trans * rng.standard_normal(shape)
-    grasp_turn = rotation_minus_identity(config.sigma_grasp_rot * rng.standard_normal(shape))
-    obj_turn = rotation_minus_identity(config.sigma_obj_rot * rng.standard_normal(shape))
-    obj_shift = config.sigma_obj_trans * rng.standard_normal(shape)
-    friction = truncated_normal(
-        rng, config.friction_mean, config.friction_std, 0.0, 1.0, (n, k)
+    if k < 1:
+        raise ValueError(f"quality.num_samples is {k}; set it to 1 or more in the config file.")
+    sample_centers, sample_axes, friction = sample_perturbations(
+        centers, axes, center_of_mass, config, rng
     )
-
-    # The grasp in the perturbed world, then brought into the object frame by the inverse object
-    # pose; written as x + (R^T - I) x so a zero perturbation reproduces the nominal grasp exactly.
-    world_center = centers[:, None, :] + grasp_shift
-    world_axis = axes[:, None, :] + np.einsum("nkij,nj->nki", grasp_turn, axes)
-    obj_turn_t = obj_turn.swapaxes(-1, -2)  # R^T - I
-    offset = world_center - com - obj_shift
-    sample_center = world_center - obj_shift + np.einsum("nkij,nkj->nki", obj_turn_t, offset)
-    # Rotations keep the axes unit to round-off; jaw_contacts normalises the ray directions.
-    sample_axis = world_axis + np.einsum("nkij,nkj->nki", obj_turn_t, world_axis)
-
-    all_centers = np.concatenate([centers, sample_center.reshape(-1, 3)])
-    all_axes = np.concatenate([axes, sample_axis.reshape(-1, 3)])
-    all_friction = np.concatenate(
-        [np.full(n, config.friction_coef), friction.reshape(-1)]
-    )
+    all_centers = np.concatenate([centers, sample_centers.reshape(-1, 3)])
+    all_axes = np.concatenate([axes, sample_axes.reshape(-1, 3)])
+    all_friction = np.concatenate([np.full(n, config.friction_coef), friction.reshape(-1)])
     contacts, normals_in, found = jaw_contacts(caster, all_centers, all_axes, max_width)
     epsilon = np.zeros(len(all_centers))
     epsilon[found] = ferrari_canny_l1_batch(
         contacts[found],
         normals_in[found],
-        com,
+        center_of_mass,
         all_friction[found],
         num_cone_faces=config.num_cone_faces,
         torque_scaling=config.torque_scaling,
         soft_fingers=config.soft_fingers,
         finger_radius=finger_radius,
     )
-    quality = epsilon[:n]
     robust = epsilon[n:].reshape(n, k).mean(axis=1)
-    return robust, quality
+    return robust, epsilon[:n]

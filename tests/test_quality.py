@@ -8,13 +8,15 @@ import numpy as np
 import pytest
 import trimesh
 from scipy.optimize import nnls
-from scipy.spatial import ConvexHull
+from scipy.spatial import ConvexHull, QhullError
 
 from datagen.config import QualityConfig
 from datagen.quality import (
+    QHULL_FAST,
     ferrari_canny_l1,
     ferrari_canny_l1_batch,
     grasp_wrenches,
+    hull_epsilon,
     robust_quality,
 )
 from datagen.raycast import MeshRaycaster
@@ -65,7 +67,11 @@ def reference_epsilon(contacts, normals_in, com, mu, ts=1000.0, soft=True, radiu
     for i, closing in enumerate((chord, -chord)):
         if np.degrees(np.arccos(np.clip(closing @ normals_in[i], -1, 1))) > np.degrees(np.arctan(mu)):
             return 0.0  # slips
-    columns = reference_wrenches(contacts, normals_in, com, mu, ts, soft, radius)
+    return reference_hull_epsilon(reference_wrenches(contacts, normals_in, com, mu, ts, soft, radius))
+
+
+def reference_hull_epsilon(columns):
+    """Dex-Net's epsilon of wrench columns (6, k): one min-norm QP per hull facet."""
     if np.linalg.matrix_rank(columns, tol=1e-9 * np.abs(columns).max()) < 6:
         return 0.0  # a flat wrench set holds no 6-D ball
     if min_norm_in_hull(columns) > 1e-9:
@@ -134,6 +140,24 @@ def test_matches_reference_without_soft_fingers_and_other_scalings():
             if not soft:
                 # Two point contacts cannot resist torsion about their chord.
                 assert got == 0.0
+
+
+def test_nearly_degenerate_wrench_sets_fall_back_to_merged_hull():
+    # Round-off-sized noise makes the coplanar pyramid columns nearly but not exactly coplanar,
+    # which the unmerged fast hull refuses; the merged retry must still give the right epsilon.
+    rng = np.random.default_rng(5)
+    fast_failed = 0
+    for contacts, normals, com, mu in random_configurations(rng, 45):
+        wrenches, grips = grasp_wrenches(contacts[None], normals[None], com, mu)
+        if not grips[0]:
+            continue
+        points = wrenches[0].T + 1e-13 * rng.normal(size=(20, 6))
+        try:
+            ConvexHull(points, qhull_options=QHULL_FAST)
+        except QhullError:
+            fast_failed += 1
+        assert hull_epsilon(points) == pytest.approx(reference_hull_epsilon(points.T), rel=1e-6, abs=0.0)
+    assert fast_failed >= 5
 
 
 # --- known answers on a cube ------------------------------------------------------------------
