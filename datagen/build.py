@@ -112,7 +112,8 @@ def object_datapoints(path: str | Path, config: BuildConfig):
         if len(keep) == 0:
             continue
         free = collision_free[keep]
-        pose_robust = np.where(free, robust[keep], 0.0)
+        # Labels from the stored float32 values, so that label == (robust_quality > threshold).
+        pose_robust = np.where(free, robust[keep], 0.0).astype(np.float32)
         pose_id = derive_id("pose", oid, pose_index)
         cam_poses, intrinsics, offsets = sample_cameras(
             stage_rng(seed, oid, f"render/{pose_index}"), render.images_per_pose, render

@@ -131,7 +131,10 @@ def test_kill_and_resume_equals_uninterrupted(meshes, reference, tmp_path):
     a, b = _contents(reference), _contents(out)
     for name in FIELDS:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
-    assert read_manifest(out)["totals"]["datapoints"] == read_manifest(reference)["totals"]["datapoints"]
+    counts = lambda d: {k: v for k, v in read_manifest(d)["totals"].items() if k != "stage_seconds"}  # noqa: E731
+    assert counts(out) == counts(reference)
+    shas = lambda d: [s["sha256"] for s in read_manifest(d)["shards"]]  # noqa: E731
+    assert shas(out) == shas(reference)  # byte-identical shards
     assert not (out / ".staging").exists()
 
 
