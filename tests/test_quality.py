@@ -19,7 +19,7 @@ from datagen.quality import (
     hull_epsilon,
     robust_quality,
 )
-from datagen.raycast import MeshRaycaster
+from datagen.raycast import MeshRaycaster, jaw_contacts
 
 # --- the slow reference, written the way Dex-Net computes it ---------------------------------
 
@@ -253,8 +253,6 @@ def test_robust_quality_deterministic_and_nominal(cube_grasps):
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
     robust, quality = runs[0]
     # The nominal metric is the plain metric at the nominal contacts (the box faces).
-    from datagen.raycast import jaw_contacts
-
     contacts, normals, found = jaw_contacts(caster, centers, axes, 0.05)
     assert found.all()
     np.testing.assert_allclose(quality, ferrari_canny_l1_batch(contacts, normals, np.zeros(3), 0.5), rtol=1e-12)
@@ -325,8 +323,6 @@ def test_friction_draws_are_truncated_to_unit_interval(cube_grasps):
         num_samples=20, sigma_grasp_trans=0.0, sigma_grasp_rot=0.0, sigma_obj_trans=0.0, sigma_obj_rot=0.0, friction_std=3.0
     )
     robust, _ = robust_quality(caster, centers, axes, np.zeros(3), config, 0.05, 0.01, np.random.default_rng(0))
-    from datagen.raycast import jaw_contacts
-
     contacts, normals, _ = jaw_contacts(caster, centers, axes, 0.05)
     best = ferrari_canny_l1_batch(contacts, normals, np.zeros(3), 1.0)
     assert np.all(robust <= best + 1e-12) and np.any(robust > 0.0)
