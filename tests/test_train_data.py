@@ -1,0 +1,169 @@
+"""Dataset readers, splits, normalisation and the streaming loader of the train package."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from train.data import DataError, open_dataset
+from train.loader import BlockShuffleStream, _round_robin_resume, make_loader
+from train.normalise import compute_normalisation
+from train.split import make_split, split_rows
+from train_fixtures import make_rows, write_dexnet, write_shards
+
+
+@pytest.fixture(scope="module")
+def rows():
+    return make_rows(n_objects=5, poses_per_object=3, images_per_pose=2, grasps_per_image=4, size=8)
+
+
+@pytest.fixture(scope="module")
+def shards(rows, tmp_path_factory):
+    return open_dataset(write_shards(tmp_path_factory.mktemp("g"), rows, rows_per_shard=25))
+
+
+def test_graspforge_reader_returns_the_written_rows(rows, shards):
+    assert shards.format == "graspforge" and len(shards) == 120 and shards.out_size == 8
+    assert len(shards.files) == 5  # 120 rows in shards of 25
+    picked = np.array([119, 3, 50, 24, 25])
+    got = shards.read_rows(picked)
+    for name in ("depth_ims", "grasp_depth", "label", "object_id", "pose_id", "image_id"):
+        np.testing.assert_array_equal(got[name], rows[name][picked])
+
+
+@pytest.mark.parametrize("object_key", ["object_labels", "obj_labels"])
+def test_dexnet_reader(rows, tmp_path, object_key):
+    rows = dict(rows)
+    quality = np.full(len(rows["label"]), 0.001, dtype=np.float32)
+    quality[:3] = [0.002, 0.0021, 0.05]  # the threshold itself is negative: label is q > 0.002
+    rows["robust_quality"] = quality
+    ds = open_dataset(write_dexnet(tmp_path, rows, per_file=50, object_key=object_key))
+    assert ds.format == "dexnet" and len(ds) == 120 and ds.out_size == 8 and len(ds.files) == 3
+    np.testing.assert_array_equal(ds.labels[:4], [0, 1, 1, 0])
+    assert ds.labels[3:].sum() == 0
+    got = ds.read_rows(np.arange(120)[::-7])
+    np.testing.assert_array_equal(got["depth_ims"], rows["depth_ims"][::-7])
+    np.testing.assert_array_equal(got["grasp_depth"], rows["hand_pose"][::-7, 2])
+    np.testing.assert_array_equal(ds.ids["object_id"], rows["object_id"])
+    np.testing.assert_array_equal(ds.ids["image_id"], rows["image_id"])
+
+
+@pytest.mark.parametrize("kind", ["image", "pose", "object", "datapoint"])
+def test_split_never_leaks(shards, kind):
+    split = make_split(shards, kind, 0.8, seed=3)
+    train, val = split_rows(shards, split)
+    assert len(np.intersect1d(train, val)) == 0 and len(train) + len(val) == len(shards)
+    if kind == "datapoint":
+        assert len(train) == 96
+    else:
+        field = {"image": "image_id", "pose": "pose_id", "object": "object_id"}[kind]
+        ids = shards.ids[field]
+        assert len(np.intersect1d(ids[train], ids[val])) == 0
+        n_ids = len(np.unique(ids))
+        assert len(split["train_ids"]) == round(0.8 * n_ids)
+        assert sorted(split["train_ids"] + split["val_ids"]) == np.unique(ids).tolist()
+
+
+def test_split_is_seeded(shards):
+    a = make_split(shards, "pose", 0.8, seed=1)
+    assert a == make_split(shards, "pose", 0.8, seed=1)
+    assert a["val_ids"] != make_split(shards, "pose", 0.8, seed=2)["val_ids"]
+    json.dumps(a)  # written as split.json
+
+
+def test_split_of_one_object_is_an_error(rows, tmp_path):
+    one = {k: v[:24] for k, v in rows.items()}  # the first object only
+    ds = open_dataset(write_shards(tmp_path, one))
+    with pytest.raises(DataError, match="--split object"):
+        make_split(ds, "object", 0.8, 0)
+
+
+def test_normalisation_uses_training_rows_only(rows, tmp_path):
+    rows = {k: v.copy() for k, v in rows.items()}
+    val = np.arange(60, 120)
+    rows["depth_ims"][val] += 5.0  # validation rows far off: they must not move the statistics
+    rows["grasp_depth"][val] -= 3.0
+    ds = open_dataset(write_shards(tmp_path, rows, rows_per_shard=25))
+    train = np.r_[np.arange(0, 60, 2), np.arange(1, 60, 2)[:10]]
+    norm = compute_normalisation(ds, np.sort(train))
+    d = rows["depth_ims"][np.sort(train)].astype(np.float64)
+    assert norm["pixel_mean"] == pytest.approx(d.mean(), rel=1e-9)
+    assert norm["pixel_std"] == pytest.approx(d.std(), rel=1e-6)
+    assert norm["z_mean"] == pytest.approx(rows["grasp_depth"][np.sort(train)].mean(), rel=1e-6)
+    assert norm["z_std"] == pytest.approx(rows["grasp_depth"][np.sort(train)].std(), rel=1e-4)
+
+
+@pytest.fixture(scope="module")
+def numbered(rows, tmp_path_factory):
+    """A dataset whose grasp_depth is the row number, to trace rows through the loader."""
+    rows = dict(rows)
+    rows["grasp_depth"] = np.arange(120, dtype=np.float32)
+    return open_dataset(write_shards(tmp_path_factory.mktemp("n"), rows, rows_per_shard=25))
+
+
+def _epoch(stream, workers=0):
+    return [z.numpy().astype(int) for _, z, _ in make_loader(stream, workers)]
+
+
+def test_loader_epoch_shuffles_across_shards_and_covers_rows_once(numbered):
+    train = np.arange(0, 120, 3)[:37]  # 37 rows spread over all 5 shards
+    stream = BlockShuffleStream(numbered, train, 8, shuffle=True, seed=0, block_rows=5,
+                                window_batches=2)
+    batches = _epoch(stream)
+    assert len(batches) == len(stream) == 4  # 37 // 8, the partial batch dropped
+    seen = np.concatenate(batches)
+    assert len(np.unique(seen)) == 32 and set(seen) <= set(train)
+    assert max(len(np.unique(b // 25)) for b in batches) >= 2  # a batch mixes shards
+    other = BlockShuffleStream(numbered, train, 8, shuffle=True, seed=0, block_rows=5, window_batches=2)
+    other.set_epoch(1)
+    assert not np.array_equal(np.concatenate(_epoch(other)), seen)  # a new order per epoch
+    # validation streams read every row once, in order, with the last partial batch
+    val = BlockShuffleStream(numbered, train, 8, shuffle=False)
+    np.testing.assert_array_equal(np.concatenate(_epoch(val)), train)
+
+
+@pytest.mark.parametrize("workers,skip", [(0, 7), (2, 7), (3, 8), (3, 28)])
+def test_loader_skip_resumes_mid_epoch(numbered, workers, skip):
+    stream = BlockShuffleStream(numbered, np.arange(120), 4, shuffle=True, seed=5, block_rows=6,
+                                window_batches=3)
+    stream.set_epoch(2)
+    full = _epoch(stream, workers)
+    stream.set_epoch(2, skip_batches=skip)
+    rest = _epoch(stream, workers)
+    assert len(full) == 30 and len(rest) == 30 - skip
+    for a, b in zip(full[skip:], rest):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_round_robin_resume():
+    # counts 3, 1, 2 are yielded as streams 0 1 2 0 2 0
+    taken, order = _round_robin_resume(np.array([3, 1, 2]), 5)
+    np.testing.assert_array_equal(taken, [2, 1, 2])
+    np.testing.assert_array_equal(order, [0])
+    taken, order = _round_robin_resume(np.array([3, 1, 2]), 4)
+    np.testing.assert_array_equal(taken, [2, 1, 1])
+    np.testing.assert_array_equal(order, [2, 0])
+    taken, order = _round_robin_resume(np.array([4, 4]), 3)
+    np.testing.assert_array_equal(taken, [2, 1])
+    np.testing.assert_array_equal(order, [1, 0])
+    taken, order = _round_robin_resume(np.array([2, 0, 1]), 0)
+    np.testing.assert_array_equal(order, [0, 2])
+
+
+def test_loader_shards_ranks_disjointly_and_evenly(numbered):
+    parts = []
+    for rank in range(3):
+        stream = BlockShuffleStream(numbered, np.arange(110), 4, shuffle=True, seed=1,
+                                    block_rows=5, window_batches=4, rank=rank, world=3)
+        parts.append(np.concatenate(_epoch(stream)))
+    assert len({len(p) for p in parts}) == 1 and len(parts[0]) >= 32
+    all_rows = np.concatenate(parts)
+    assert len(np.unique(all_rows)) == len(all_rows)
+
+
+def test_loader_yields_model_ready_dtypes(shards):
+    depth, z, label = next(iter(make_loader(
+        BlockShuffleStream(shards, np.arange(120), 16, shuffle=True), 0)))
+    assert depth.shape == (16, 8, 8) and depth.dtype == torch.float32
+    assert z.shape == (16,) and label.dtype == torch.int64

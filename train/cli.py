@@ -1,0 +1,103 @@
+"""Command line: `train fit` and `train eval` (docs/training.md describes every flag)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from datagen.config import ConfigError
+from train.config import ARCHS, DEVICES, OPTIMIZERS, SPLITS, load_config, read_run_config, validate
+from train.data import DataError
+
+# flags a resumed run may change; everything else is fixed by the run's config.json
+RESUME_FLAGS = ("data", "epochs", "steps", "workers", "device")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="train", description="Train and evaluate GQ-CNNs.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    fit = sub.add_parser("fit", help="train a GQ-CNN on a dataset folder")
+    fit.add_argument("--data", help="dataset folder (datagen build output or Dex-Net 2.0 tensors/)")
+    fit.add_argument("--out", required=True, help="run folder to write")
+    fit.add_argument("--split", choices=SPLITS)
+    fit.add_argument("--arch", choices=ARCHS)
+    fit.add_argument("--aug", help="none | all | comma list of sym,mult,multz,gp")
+    fit.add_argument("--epochs", type=int)
+    fit.add_argument("--steps", type=int, help="total optimizer steps (overrides --epochs)")
+    fit.add_argument("--seed", type=int)
+    fit.add_argument("--config", help="YAML file of TrainConfig keys")
+    fit.add_argument("--resume", action="store_true", help="continue the run in --out")
+    fit.add_argument("--batch-size", dest="batch_size", type=int)
+    fit.add_argument("--lr", type=float)
+    fit.add_argument("--optimizer", choices=OPTIMIZERS)
+    fit.add_argument("--workers", type=int)
+    fit.add_argument("--device", choices=DEVICES)
+    ev = sub.add_parser("eval", help="evaluate a run's best checkpoint")
+    ev.add_argument("run", help="run folder written by train fit")
+    ev.add_argument("--data", help="evaluate on every row of this dataset instead")
+    ev.add_argument("--json", action="store_true", help="print the report as JSON")
+    ev.add_argument("--device", choices=DEVICES, default="auto")
+    return parser
+
+
+def _fit(args: argparse.Namespace) -> int:
+    from train.fit import fit
+
+    keys = ("data", "split", "arch", "aug", "epochs", "steps", "seed", "batch_size", "lr",
+            "optimizer", "workers", "device")
+    given = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
+    if args.resume:
+        fixed = sorted(set(given) - set(RESUME_FLAGS)) + (["config"] if args.config else [])
+        if fixed:
+            raise ConfigError(f"--resume continues {args.out} with its own config.json; drop "
+                              f"{', '.join('--' + k.replace('_', '-') for k in fixed)} or start a new --out.")
+        config = read_run_config(args.out)
+        import dataclasses
+
+        config = validate(dataclasses.replace(config, **given))
+    else:
+        if "data" not in given:
+            raise ConfigError("train fit: --data is required; give a dataset folder.")
+        config = load_config(args.config, {**given, "out": args.out})
+    metrics = fit(config, resume=args.resume)
+    if metrics:
+        final = metrics["final"]
+        print(f"{config.out}: step {metrics['step']}, validation accuracy {final['accuracy']:.4f}, "
+              f"AUC {final['auc']:.4f}, best {metrics['best']['accuracy']:.4f} at step "
+              f"{metrics['best'].get('step')}")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from train.evaluate import evaluate
+
+    report = evaluate(args.run, args.data, device=args.device)
+    if args.json:
+        print(json.dumps(report, indent=2, default=float))
+        return 0
+    print(f"{report['run']} on the {report['data']} ({report['n']} rows)")
+    print(f"  accuracy {report['accuracy']:.4f}  loss {report['loss']:.4f}  AUC {report['auc']:.4f}"
+          f"  AP {report['ap']:.4f}  ECE {report['ece']:.4f}")
+    print(f"  confusion: tp {report['tp']}  fp {report['fp']}  tn {report['tn']}  fn {report['fn']}")
+    print(f"  temperature {report['temperature']:.3f}: ECE {report['calibrated']['ece']:.4f}, "
+          f"loss {report['calibrated']['loss']:.4f}")
+    print(f"  plots: calibration.png roc.png pr.png learning_curves.png in {report['run']}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return _fit(args) if args.command == "fit" else _eval(args)
+    except (DataError, ConfigError) as exc:
+        print(f"train {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"train {args.command}: interrupted; continue with `train fit --out ... --resume`.",
+              file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

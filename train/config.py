@@ -1,0 +1,139 @@
+"""Every configurable value of `train fit`, with its reference default (REFERENCE.md, seed paper).
+
+One dataclass, read top to bottom like nanoGPT's header. A YAML file given with `--config`
+overrides any subset of keys; command-line flags override the file. The resolved config is
+written into the run folder as config.json and read back by `--resume` and `train eval`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from datagen.config import ConfigError, _merge
+
+SPLITS = ("image", "pose", "object", "datapoint")
+ARCHS = ("gqcnn2", "improved")
+AUGMENTATIONS = ("sym", "mult", "multz", "gp")  # normalize is always on
+OPTIMIZERS = ("adam", "sgd")
+DEVICES = ("auto", "cpu", "cuda")
+REFERENCE_LR = {"adam": 1e-4, "sgd": 0.01}  # seed paper (Adam); Dex-Net's GQ-CNN 2.0 (SGD)
+
+
+@dataclass
+class TrainConfig:
+    # data
+    data: str = ""  # dataset folder: graspforge shards or a Dex-Net 2.0 tensors/ folder
+    out: str = ""  # run folder
+    split: str = "image"  # image | pose | object (by id) | datapoint (Dex-Net's per-row split)
+    train_fraction: float = 0.8  # share of ids (or rows, for datapoint) on the training side
+    # model
+    arch: str = "improved"  # gqcnn2 (Dex-Net 2.0) | improved (seed paper)
+    gqcnn2_second_pool: bool = False  # gqcnn2 only: the later config's pool after conv2_2
+    # augmentation, applied to raw metres before normalisation
+    aug: str = "all"  # none | all | comma list of sym,mult,multz,gp
+    gamma_shape: float = 1000.0  # multiplicative Gamma(shape, 1/shape): mean 1, std 0.0316
+    gp_prob: float = 0.5  # share of images that get GP noise
+    gp_grid: int = 8  # GP noise is drawn on a gp_grid x gp_grid grid, upsampled bicubically
+    gp_sigma: float = 0.005  # metres, std of the GP noise grid values
+    # optimisation
+    epochs: int = 5  # Dex-Net 2.0 trained 5 epochs; ignored when steps > 0
+    steps: int = 0  # total optimizer steps; 0: run `epochs` epochs
+    batch_size: int = 128  # per process (per rank under torchrun)
+    optimizer: str = "adam"  # adam (seed paper) | sgd (Dex-Net, momentum below)
+    lr: float = 0.0  # 0: the optimizer's reference rate, adam 1e-4 / sgd 0.01
+    lr_decay: float = 0.95  # multiplied into the lr every lr_decay_steps steps
+    lr_decay_steps: int = 50000
+    weight_decay: float = 1e-5  # L2 penalty added to the gradient (both optimizers)
+    momentum: float = 0.9  # sgd only
+    class_weight: str = "none"  # none | balanced: weight classes by n / (2 n_class) in the loss
+    seed: int = 0  # split, weight init, data order and augmentation draws
+    # machinery
+    workers: int = 2  # loader processes (0: read in the training process)
+    device: str = "auto"  # auto (cuda if available) | cpu | cuda
+    eval_every: int = 0  # steps between validations; 0: at the end of every epoch
+    checkpoint_every: int = 500  # steps between last.pt saves (also at every validation)
+    block_rows: int = 256  # rows read contiguously from one shard; the unit of shuffling
+    window_batches: int = 32  # batches drawn from one in-memory window of shuffled blocks
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def aug_set(self) -> frozenset[str]:
+        """The switched-on augmentations named by `aug`."""
+        if self.aug == "none":
+            return frozenset()
+        if self.aug == "all":
+            return frozenset(AUGMENTATIONS)
+        names = frozenset(a.strip() for a in self.aug.split(",") if a.strip())
+        return names
+
+    def resolved_lr(self) -> float:
+        return self.lr if self.lr > 0 else REFERENCE_LR[self.optimizer]
+
+
+def validate(config: TrainConfig) -> TrainConfig:
+    """Raise ConfigError naming the key and its valid values for anything out of range."""
+    choices = {"split": SPLITS, "arch": ARCHS, "optimizer": OPTIMIZERS, "device": DEVICES,
+               "class_weight": ("none", "balanced")}
+    for key, valid in choices.items():
+        if getattr(config, key) not in valid:
+            raise ConfigError(
+                f"--{key.replace('_', '-')} {getattr(config, key)!r}: choose one of {', '.join(valid)}."
+            )
+    unknown = config.aug_set() - set(AUGMENTATIONS)
+    if unknown or (config.aug not in ("none", "all") and not config.aug_set()):
+        raise ConfigError(
+            f"--aug {config.aug!r}: give none, all, or a comma list of {','.join(AUGMENTATIONS)}."
+        )
+    if not 0.0 < config.train_fraction < 1.0:
+        raise ConfigError(f"train_fraction {config.train_fraction}: give a value in (0, 1).")
+    positive = {"batch_size": config.batch_size, "lr_decay_steps": config.lr_decay_steps,
+                "block_rows": config.block_rows, "window_batches": config.window_batches,
+                "checkpoint_every": config.checkpoint_every, "gp_grid": config.gp_grid}
+    for key, value in positive.items():
+        if value < 1:
+            raise ConfigError(f"--{key.replace('_', '-')} {value}: give a positive integer.")
+    for key in ("epochs", "steps", "workers", "eval_every"):
+        if getattr(config, key) < 0:
+            raise ConfigError(f"--{key.replace('_', '-')} {getattr(config, key)}: must not be negative.")
+    if config.steps == 0 and config.epochs == 0:
+        raise ConfigError("--epochs 0 with --steps 0 trains nothing; give one of them > 0.")
+    return config
+
+
+def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """Defaults, then the YAML file at `path` (if any), then `overrides` (flat dict of keys)."""
+    import yaml
+
+    config = TrainConfig()
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"--config {path}: no such file; give the path of a YAML file.")
+        try:
+            values = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--config {path}: not valid YAML ({exc}).") from None
+        try:
+            config = _merge(config, values, "config")
+        except ConfigError as exc:
+            raise ConfigError(f"--config {path}: {exc}") from None
+    if overrides:
+        config = _merge(config, overrides, "flags")
+    return validate(config)
+
+
+def read_run_config(run: str | Path) -> TrainConfig:
+    """The TrainConfig written into a run folder by `train fit`."""
+    path = Path(run) / "config.json"
+    try:
+        values = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: not found; give a run folder written by `train fit`.") from None
+    except json.JSONDecodeError:
+        raise ConfigError(f"{path}: not valid JSON; the run folder is damaged.") from None
+    return validate(_merge(TrainConfig(), values, str(path)))

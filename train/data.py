@@ -1,0 +1,245 @@
+"""Reading a grasp dataset: graspforge shards (datagen/schema.py) or a Dex-Net 2.0 tensors/ folder.
+
+`open_dataset(path)` detects the format, checks the folder, loads the small per-row columns
+(labels and ids) into memory and returns a `Dataset` whose `read` pulls a contiguous row range
+of one file. The bulky depth images stay on disk; files are opened lazily in each process, so a
+`Dataset` can be handed to loader workers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from datagen.schema import MANIFEST_NAME, SCHEMA_VERSION
+
+DEXNET_LABEL_THRESHOLD = 0.002  # REFERENCE.md: robust Ferrari-Canny epsilon > 0.002 is positive
+SPLIT_ID_FIELDS = {"image": "image_id", "pose": "pose_id", "object": "object_id"}
+_READ_FIELDS = ("depth_ims", "grasp_depth", "label")
+_DEXNET_IDS = {"object_id": ("object_labels", "obj_labels"), "pose_id": ("pose_labels",),
+               "image_id": ("image_labels",)}
+
+
+class DataError(ValueError):
+    """A dataset folder a user gave is missing, damaged or unusable; the message says how."""
+
+
+@dataclass
+class Dataset:
+    """A dataset folder opened for training.
+
+    files : paths, one per shard (graspforge) or per file number (dexnet: the depth tensor file)
+    offsets : (n_files + 1,) int64, global row index of each file's first row
+    labels : (N,) uint8, 1 where robust quality > label_threshold
+    ids : object_id, pose_id, image_id, each (N,) int64
+    out_size : crop size in pixels (images are out_size x out_size)
+    """
+
+    root: Path
+    format: str  # "graspforge" | "dexnet"
+    files: list[Path]
+    offsets: np.ndarray
+    out_size: int
+    label_threshold: float
+    labels: np.ndarray
+    ids: dict[str, np.ndarray]
+    _handles: dict = field(default_factory=dict, repr=False)
+    _pid: int = field(default=-1, repr=False)
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def __getstate__(self):
+        # open HDF5 handles must not cross a process boundary; each worker opens its own
+        state = dict(self.__dict__)
+        state["_handles"], state["_pid"] = {}, -1
+        return state
+
+    def file_rows(self, index: int) -> int:
+        return int(self.offsets[index + 1] - self.offsets[index])
+
+    def read(self, index: int, start: int, stop: int) -> dict[str, np.ndarray]:
+        """Rows [start, stop) of file `index`: depth_ims (n, S, S) float32 metres,
+        grasp_depth (n,) float32 metres, label (n,) uint8."""
+        if self.format == "dexnet":
+            return {name: arr[start:stop] for name, arr in self._read_dexnet(index).items()}
+        handle = self._h5(index)
+        return {name: handle[name][start:stop] for name in _READ_FIELDS}
+
+    def read_rows(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """Any global rows (n,) int: depth_ims, grasp_depth, label, object_id, pose_id, image_id,
+        in the order given."""
+        rows = np.asarray(rows, dtype=np.int64)
+        order = np.argsort(rows, kind="stable")
+        sorted_rows = rows[order]
+        file_of = np.searchsorted(self.offsets, sorted_rows, side="right") - 1
+        parts = []
+        for index in np.unique(file_of):
+            local = sorted_rows[file_of == index] - self.offsets[index]
+            chunk = self.read(int(index), int(local[0]), int(local[-1]) + 1)
+            parts.append({k: v[local - local[0]] for k, v in chunk.items()})
+        out = {k: np.concatenate([p[k] for p in parts]) if parts else np.zeros(0) for k in _READ_FIELDS}
+        inverse = np.empty_like(order)
+        inverse[order] = np.arange(len(order))
+        out = {k: v[inverse] for k, v in out.items()}
+        out.update({k: v[rows] for k, v in self.ids.items()})
+        return out
+
+    def _h5(self, index: int):
+        import h5py
+
+        if self._pid != os.getpid():
+            self._handles, self._pid = {}, os.getpid()
+        if index not in self._handles:
+            self._handles[index] = h5py.File(self.files[index], "r")
+        return self._handles[index]
+
+    def _read_dexnet(self, index: int) -> dict[str, np.ndarray]:
+        # npz members are compressed whole, so a file is always read entirely (and cached once)
+        if self._pid != os.getpid():
+            self._handles, self._pid = {}, os.getpid()
+        cached = self._handles.get("dexnet")
+        if cached is not None and cached[0] == index:
+            return cached[1]
+        number = self.files[index].name.rsplit("_", 1)[1]
+        tensors = self.files[index].parent
+        depth = _npz(tensors / f"depth_ims_tf_table_{number}")
+        poses = _npz(tensors / f"hand_poses_{number}")
+        quality = _npz(tensors / f"robust_ferrari_canny_{number}")
+        arrays = {
+            "depth_ims": depth.reshape(depth.shape[0], depth.shape[1], depth.shape[2]).astype(np.float32),
+            "grasp_depth": poses[:, 2].astype(np.float32),
+            "label": (quality > self.label_threshold).astype(np.uint8),
+        }
+        self._handles["dexnet"] = (index, arrays)
+        return arrays
+
+
+def open_dataset(path: str | Path) -> Dataset:
+    """Open a graspforge dataset (manifest.json + shards/) or a Dex-Net 2.0 folder
+    (config.json + tensors/<field>_NNNNN.npz); raise DataError saying what is wrong."""
+    root = Path(path)
+    if not root.is_dir():
+        raise DataError(f"--data {root}: no such folder; give a dataset folder from `datagen build`.")
+    if (root / MANIFEST_NAME).is_file():
+        return _open_graspforge(root)
+    if (root / "tensors").is_dir():
+        return _open_dexnet(root)
+    raise DataError(
+        f"--data {root}: neither {MANIFEST_NAME} nor tensors/ found; give a folder written by "
+        "`datagen build` or `datagen export --format dexnet`."
+    )
+
+
+def _open_graspforge(root: Path) -> Dataset:
+    import h5py
+
+    manifest_path = root / MANIFEST_NAME
+    try:
+        manifest = json.loads(manifest_path.read_text())
+        shards = manifest["shards"]
+        out_size = int(manifest["config"]["crops"]["out_size"])
+        threshold = float(manifest["label_threshold"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+        raise DataError(
+            f"{manifest_path}: not a graspforge manifest (bad JSON or missing shards/config/"
+            "label_threshold); rebuild the dataset with `datagen build`."
+        ) from None
+    if manifest.get("schema_version") != SCHEMA_VERSION:
+        raise DataError(
+            f"{manifest_path}: schema_version {manifest.get('schema_version')!r}, this train "
+            f"reads {SCHEMA_VERSION}; rebuild the dataset with this version of datagen."
+        )
+    if not shards:
+        raise DataError(f"{manifest_path}: lists no shards; the build produced no datapoints.")
+    files, lengths, labels = [], [], []
+    ids = {name: [] for name in SPLIT_ID_FIELDS.values()}
+    for entry in shards:
+        shard = root / entry["file"]
+        try:
+            with h5py.File(shard, "r") as handle:
+                missing = [n for n in (*_READ_FIELDS, *ids) if n not in handle]
+                if missing:
+                    raise DataError(f"{shard}: missing fields {missing}; rebuild the dataset.")
+                n = handle["label"].shape[0]
+                shape = handle["depth_ims"].shape
+                if shape[1:] != (out_size, out_size):
+                    raise DataError(
+                        f"{shard}: depth_ims are {shape[1]}x{shape[2]} px but the manifest says "
+                        f"crops.out_size {out_size}; rebuild the dataset so all crops match."
+                    )
+                for name in (*_READ_FIELDS, *ids):
+                    if handle[name].shape[0] != n:
+                        raise DataError(f"{shard}: field {name} has {handle[name].shape[0]} rows, "
+                                        f"label has {n}; the shard is damaged, rebuild it.")
+                labels.append(handle["label"][:].astype(np.uint8))
+                for name in ids:
+                    ids[name].append(handle[name][:].astype(np.int64))
+        except FileNotFoundError:
+            raise DataError(f"{shard}: listed in the manifest but missing; rebuild the dataset.") from None
+        except OSError:
+            raise DataError(f"{shard}: not a readable HDF5 file; rebuild the dataset.") from None
+        files.append(shard)
+        lengths.append(n)
+    return Dataset(root, "graspforge", files, np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+                   out_size, threshold, np.concatenate(labels),
+                   {k: np.concatenate(v) for k, v in ids.items()})
+
+
+def _npz(stem: Path) -> np.ndarray:
+    path = stem.with_name(stem.name + ".npz")
+    try:
+        with np.load(path) as archive:
+            return archive["arr_0"]
+    except FileNotFoundError:
+        raise DataError(f"{path}: missing; every tensors/ file number needs all fields.") from None
+    except (OSError, KeyError, ValueError):
+        raise DataError(f"{path}: not an np.savez_compressed file with key arr_0; re-export it.") from None
+
+
+def _open_dexnet(root: Path) -> Dataset:
+    tensors = root / "tensors"
+    if not (root / "config.json").is_file():
+        raise DataError(f"{root}/config.json: missing; a Dex-Net 2.0 folder has config.json and tensors/.")
+    numbers = sorted(p.name[len("depth_ims_tf_table_"):-len(".npz")]
+                     for p in tensors.glob("depth_ims_tf_table_*.npz"))
+    if not numbers:
+        raise DataError(f"{tensors}: no depth_ims_tf_table_NNNNN.npz files; the folder is empty.")
+    files, lengths, labels = [], [], []
+    ids = {name: [] for name in _DEXNET_IDS}
+    out_size = None
+    for number in numbers:
+        depth = _npz(tensors / f"depth_ims_tf_table_{number}")
+        if depth.ndim != 4 or depth.shape[1] != depth.shape[2] or depth.shape[3] != 1:
+            raise DataError(f"{tensors}/depth_ims_tf_table_{number}.npz: shape {depth.shape}, "
+                            "expected (N, S, S, 1); re-export the dataset.")
+        if out_size is None:
+            out_size = depth.shape[1]
+        elif depth.shape[1] != out_size:
+            raise DataError(f"{tensors}/depth_ims_tf_table_{number}.npz: {depth.shape[1]} px crops, "
+                            f"earlier files have {out_size} px; export all files at one crop size.")
+        n = depth.shape[0]
+        quality = _npz(tensors / f"robust_ferrari_canny_{number}")
+        poses = _npz(tensors / f"hand_poses_{number}")
+        if len(quality) != n or len(poses) != n or poses.ndim != 2 or poses.shape[1] < 3:
+            raise DataError(f"{tensors}: file number {number} has fields of different lengths "
+                            "or hand_poses without a z column; re-export it.")
+        labels.append((quality.reshape(-1) > DEXNET_LABEL_THRESHOLD).astype(np.uint8))
+        for name, candidates in _DEXNET_IDS.items():
+            found = [c for c in candidates if (tensors / f"{c}_{number}.npz").is_file()]
+            if not found:
+                raise DataError(f"{tensors}: no {' or '.join(candidates)}_{number}.npz; "
+                                "the split needs object, pose and image labels.")
+            values = _npz(tensors / f"{found[0]}_{number}").reshape(-1).astype(np.int64)
+            if len(values) != n:
+                raise DataError(f"{tensors}/{found[0]}_{number}.npz: {len(values)} rows, expected {n}.")
+            ids[name].append(values)
+        files.append(tensors / f"depth_ims_tf_table_{number}")
+        lengths.append(n)
+    return Dataset(root, "dexnet", files, np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+                   int(out_size), DEXNET_LABEL_THRESHOLD, np.concatenate(labels),
+                   {k: np.concatenate(v) for k, v in ids.items()})

@@ -1,0 +1,79 @@
+"""`train eval`: accuracy, loss, ROC AUC, AP, confusion counts and calibration of a trained run.
+
+Predictions come from best.pt on the validation side of the run's split (or on every row of
+another dataset given with --data). A temperature T is fitted on the run's validation logits
+(NLL) and the calibrated metrics are reported next to the raw ones. Results go to eval.json and
+PNG plots (calibration with per-bin counts, ROC, PR, learning curves) into the run folder.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from train.config import read_run_config
+from train.data import DataError, open_dataset
+from train.fit import load_checkpoint, pick_device, predict
+from train.loader import BlockShuffleStream
+from train.metrics import fit_temperature, reliability, summarise
+from train.models import build_model
+from train.normalise import load_normalisation
+from train.split import load_split, split_rows
+
+
+def _probs(logits: np.ndarray, temperature: float = 1.0) -> np.ndarray:
+    margin = (logits[:, 1] - logits[:, 0]) / temperature
+    return 1.0 / (1.0 + np.exp(-margin))
+
+
+def evaluate(run: str | Path, data: str | Path | None = None, device: str = "auto",
+             workers: int = 0, plots: bool = True) -> dict:
+    """Metrics of the run's best checkpoint; writes eval.json (and the plots) into `run`."""
+    run = Path(run)
+    if not run.is_dir():
+        raise DataError(f"{run}: no such run folder; give the --out folder of `train fit`.")
+    config = read_run_config(run)
+    norm = load_normalisation(run)
+    checkpoint = load_checkpoint(run / "best.pt")
+    torch_device = pick_device(device)
+    model = build_model(checkpoint["arch"], checkpoint["out_size"], checkpoint["gqcnn2_second_pool"])
+    model.load_state_dict(checkpoint["model"])
+    model.to(torch_device, memory_format=torch.channels_last)
+
+    def stream_of(dataset, rows):
+        if dataset.out_size != checkpoint["out_size"]:
+            raise DataError(f"--data {dataset.root}: {dataset.out_size} px crops but the run was "
+                            f"trained on {checkpoint['out_size']} px; give a dataset of that size.")
+        return BlockShuffleStream(dataset, rows, config.batch_size, shuffle=False,
+                                  block_rows=config.block_rows, window_batches=config.window_batches)
+
+    train_data = open_dataset(config.data)
+    _, val_rows = split_rows(train_data, load_split(run))
+    if len(val_rows) == 0:
+        raise DataError(f"{run}/split.json: no validation rows in {config.data}; the split does "
+                        "not match the dataset.")
+    val_labels, val_logits = predict(model, stream_of(train_data, val_rows), norm, torch_device, workers)
+    temperature = fit_temperature(val_labels, val_logits)
+    if data is None:
+        labels, logits, source = val_labels, val_logits, f"validation side of {config.data}"
+    else:
+        other = open_dataset(data)
+        labels, logits = predict(model, stream_of(other, np.arange(len(other))), norm,
+                                 torch_device, workers)
+        source = f"every row of {other.root}"
+    raw, scaled = _probs(logits), _probs(logits, temperature)
+    report = {"run": str(run), "data": source, "checkpoint_step": checkpoint["step"],
+              **summarise(labels, raw), "temperature": temperature,
+              "calibrated": {k: v for k, v in summarise(labels, scaled).items()
+                             if k in ("loss", "ece", "accuracy")},
+              "reliability": {k: np.asarray(v).tolist() for k, v in reliability(labels, raw).items()
+                              if k != "ece"}}
+    (run / "eval.json").write_text(json.dumps(report, indent=2, default=float))
+    if plots:
+        from train.plots import write_plots
+
+        write_plots(run, labels, raw, scaled, temperature)
+    return report

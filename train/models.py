@@ -1,0 +1,119 @@
+"""The grasp-quality networks: GQ-CNN 2.0 (Dex-Net 2.0) and the Improved GQ-CNN (seed paper).
+
+Both take a normalised depth crop (B, 1, S, S) and a normalised grasp depth z (B, 1) and return
+2 logits (B, 2) (index 1: robust grasp). Any square size S (32, 64, 96, ...) is set at
+construction; the fully connected layer after the image tower scales with it.
+docs/architecture.md has the layer tables and `describe()`'s parameter and FLOP counts.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def _lrn() -> nn.LocalResponseNorm:
+    # REFERENCE.md: radius 2, alpha 2e-5, beta 0.75, bias 1; torch divides alpha by the size 5
+    return nn.LocalResponseNorm(5, alpha=1e-4, beta=0.75, k=1.0)
+
+
+def _conv(c_in: int, c_out: int, k: int, batchnorm: bool) -> list[nn.Module]:
+    layers: list[nn.Module] = [nn.Conv2d(c_in, c_out, k, padding=k // 2, bias=not batchnorm)]
+    if batchnorm:
+        layers.append(nn.BatchNorm2d(c_out))
+    return layers + [nn.ReLU(inplace=True)]
+
+
+class GQCNN2(nn.Module):
+    """Dex-Net 2.0's GQ-CNN, layer by layer as REFERENCE.md lists it (SAME padding, ReLU):
+    conv1_1 7x7x64, conv1_2 5x5x64, LRN, pool 2; conv2_1 3x3x64, conv2_2 3x3x64, LRN
+    [, pool 2 with second_pool]; fc3 1024; pose stream pc1 16 on z; fc4 1024 on [fc3, pc1]; fc5 2."""
+
+    def __init__(self, size: int = 32, second_pool: bool = False):
+        super().__init__()
+        self.image_tower = nn.Sequential(
+            *_conv(1, 64, 7, False), *_conv(64, 64, 5, False), _lrn(), nn.MaxPool2d(2),
+            *_conv(64, 64, 3, False), *_conv(64, 64, 3, False), _lrn(),
+            *([nn.MaxPool2d(2)] if second_pool else []),
+        )
+        side = size // 2 // (2 if second_pool else 1)
+        self.fc3 = nn.Linear(64 * side * side, 1024)
+        self.pc1 = nn.Linear(1, 16)
+        self.fc4 = nn.Linear(1024 + 16, 1024)
+        self.head = nn.Linear(1024, 2)  # fc5
+
+    def forward(self, image: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        x = torch.relu(self.fc3(self.image_tower(image).flatten(1)))
+        p = torch.relu(self.pc1(z))
+        return self.head(torch.relu(self.fc4(torch.cat([x, p], dim=1))))
+
+
+class ImprovedGQCNN(nn.Module):
+    """The seed paper's GQ-CNN: wider image tower with BatchNorm after every convolution and an
+    extra pool after its last convolution; z mapped to a (16, S/4, S/4) map and merged with the
+    image features by convolution; two more convolutions after the merge; fc4 1024; fc5 2."""
+
+    Z_CHANNELS = 16
+
+    def __init__(self, size: int = 32):
+        super().__init__()
+        self.image_tower = nn.Sequential(
+            *_conv(1, 96, 7, True), *_conv(96, 96, 5, True), nn.MaxPool2d(2),
+            *_conv(96, 192, 3, True), *_conv(192, 192, 3, True), nn.MaxPool2d(2),
+        )
+        self.side = size // 4
+        # z "reshaped to the 2-D shape of the conv layer": a learned affine map of the scalar
+        # per position and channel (a constant plane is the special case of equal weights)
+        self.z_map = nn.Linear(1, self.Z_CHANNELS * self.side * self.side)
+        self.merged_tower = nn.Sequential(
+            *_conv(192 + self.Z_CHANNELS, 256, 3, True),  # conv3_1: the merge
+            *_conv(256, 256, 3, True), *_conv(256, 256, 3, True),  # conv3_2, conv3_3
+        )
+        self.fc4 = nn.Linear(256 * self.side * self.side, 1024)
+        self.head = nn.Linear(1024, 2)  # fc5
+
+    def forward(self, image: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        x = self.image_tower(image)
+        zmap = self.z_map(z).view(-1, self.Z_CHANNELS, self.side, self.side)
+        x = self.merged_tower(torch.cat([x, zmap], dim=1))
+        return self.head(torch.relu(self.fc4(x.flatten(1))))
+
+
+def build_model(arch: str, size: int, gqcnn2_second_pool: bool = False) -> nn.Module:
+    """The network `arch` ("gqcnn2" | "improved") for size x size crops."""
+    if size < 4:
+        raise ValueError(f"crop size {size}: the networks need at least 4x4 pixels.")
+    if arch == "gqcnn2":
+        return GQCNN2(size, second_pool=gqcnn2_second_pool)
+    if arch == "improved":
+        return ImprovedGQCNN(size)
+    raise ValueError(f"unknown arch {arch!r}; choose gqcnn2 or improved.")
+
+
+def describe(model: nn.Module, size: int) -> dict:
+    """Parameter count and forward FLOPs per sample (2 per multiply-add of every convolution and
+    linear layer; normalisation, ReLU and pooling add under 1% and are left out), with a row per
+    layer: {"params", "flops", "layers": [(name, output shape, params, flops), ...]}."""
+    rows = []
+
+    def hook(module, inputs, output):
+        if isinstance(module, nn.Conv2d):
+            per_out = module.in_channels // module.groups * module.kernel_size[0] * module.kernel_size[1]
+            flops = 2 * output[0].numel() * per_out
+        else:
+            flops = 2 * module.in_features * module.out_features
+        params = sum(p.numel() for p in module.parameters())
+        rows.append((names[module], tuple(output.shape[1:]), params, flops))
+
+    names = {m: n for n, m in model.named_modules()}
+    handles = [m.register_forward_hook(hook) for m in model.modules()
+               if isinstance(m, (nn.Conv2d, nn.Linear))]
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        model(torch.zeros(1, 1, size, size), torch.zeros(1, 1))
+    model.train(was_training)
+    for h in handles:
+        h.remove()
+    return {"params": sum(p.numel() for p in model.parameters()),
+            "flops": sum(r[3] for r in rows), "layers": rows}
