@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from datagen.config import GraspsConfig, GripperConfig
+from datagen.quality import tangent_basis
 from datagen.raycast import MeshRaycaster, jaw_contacts
 
 
@@ -74,16 +75,6 @@ def sample_surface(mesh, count: int, rng: np.random.Generator):
     tri = mesh.triangles[face_index]
     points = tri[:, 0] + uv[:, :1] * (tri[:, 1] - tri[:, 0]) + uv[:, 1:] * (tri[:, 2] - tri[:, 0])
     return points, face_index
-
-
-def tangent_basis(normals: np.ndarray):
-    """Unit tangents t1, t2 : (n, 3) making (t1, t2, normal) orthonormal; normals (n, 3) unit."""
-    # Cross with the world axis least aligned with each normal, so the cross is never near zero.
-    helper = np.eye(3)[np.argmin(np.abs(normals), axis=1)]
-    t1 = np.cross(normals, helper)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    t2 = np.cross(normals, t1)
-    return t1, t2
 
 
 def in_friction_cones(axes: np.ndarray, normals_in: np.ndarray, friction_coef: float) -> np.ndarray:
