@@ -52,6 +52,11 @@ def _fit(args: argparse.Namespace) -> int:
         if fixed:
             raise ConfigError(f"--resume continues {args.out} with its own config.json; drop "
                               f"{', '.join('--' + k.replace('_', '-') for k in fixed)} or start a new --out.")
+        from pathlib import Path
+
+        if not (Path(args.out) / "config.json").is_file():
+            raise ConfigError(f"--resume: {args.out} holds no run (no config.json); "
+                              "start it without --resume.")
         config = read_run_config(args.out)
         import dataclasses
 

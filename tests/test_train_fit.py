@@ -1,0 +1,122 @@
+"""`train fit` / `train eval` end to end on tiny datasets: run folder, resume, errors, eval."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from train.cli import main
+from train_fixtures import make_rows, write_shards
+
+BASE = ["--arch", "gqcnn2", "--batch-size", "16", "--lr", "1e-3", "--workers", "0",
+        "--device", "cpu", "--aug", "all"]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return write_shards(tmp_path_factory.mktemp("data"), make_rows(size=16), rows_per_shard=40)
+
+
+def _log(run, phase="train"):
+    with open(run / "log.csv", newline="") as handle:
+        return [r for r in csv.DictReader(handle) if r["phase"] == phase]
+
+
+def _weights(run, name="last.pt"):
+    return torch.load(run / name, weights_only=False)["model"]
+
+
+def test_resume_continues_exactly(data, tmp_path):
+    args = ["fit", "--data", str(data), "--split", "pose", *BASE, "--seed", "3"]
+    # 128 rows, pose split: 13 of 16 poses (104 rows) train, 6 steps per epoch
+    assert main([*args, "--out", str(tmp_path / "whole"), "--steps", "10"]) == 0
+    assert main([*args, "--out", str(tmp_path / "cut"), "--steps", "4"]) == 0
+    # a kill after the checkpoint at step 4 leaves log rows the checkpoint does not know
+    with open(tmp_path / "cut" / "log.csv", "a") as handle:
+        handle.write("5,0,train,9.9,0.0,0.001,1.0,,,\n6,0,train,9.9,0.0,0.001,1.0,,,\n")
+    assert main(["fit", "--out", str(tmp_path / "cut"), "--resume", "--steps", "10"]) == 0
+    whole, cut = _log(tmp_path / "whole"), _log(tmp_path / "cut")
+    assert [int(r["step"]) for r in cut] == list(range(1, 11))
+    assert [r["loss"] for r in cut] == [r["loss"] for r in whole]
+    assert [r["lr"] for r in cut] == [r["lr"] for r in whole]
+    a, b = _weights(tmp_path / "whole"), _weights(tmp_path / "cut")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert json.loads((tmp_path / "cut" / "split.json").read_text()) == \
+        json.loads((tmp_path / "whole" / "split.json").read_text())
+
+
+def test_run_folder_and_eval(data, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["fit", "--data", str(data), "--split", "object", *BASE, "--out", str(run),
+                 "--epochs", "2"]) == 0
+    for name in ("config.json", "split.json", "normalisation.json", "best.pt", "last.pt",
+                 "metrics.json", "log.csv"):
+        assert (run / name).is_file(), name
+    config = json.loads((run / "config.json").read_text())
+    assert config["arch"] == "gqcnn2" and config["lr"] == 1e-3 and config["weight_decay"] == 1e-5
+    split = json.loads((run / "split.json").read_text())
+    assert split["kind"] == "object" and not set(split["train_ids"]) & set(split["val_ids"])
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert {"accuracy", "loss", "auc", "ap", "ece"} <= set(metrics["final"]) <= set(metrics["best"]) | {"step"}
+    val = _log(run, "val")
+    assert len(val) == 2 and len(_log(run)) == metrics["step"]  # one validation per epoch
+    capsys.readouterr()
+    assert main(["eval", str(run), "--json", "--device", "cpu"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    # eval reads best.pt on the same validation rows: the numbers fit.py recorded for it
+    assert report["accuracy"] == pytest.approx(metrics["best"]["accuracy"])
+    assert report["auc"] == pytest.approx(metrics["best"]["auc"], abs=1e-6)
+    assert report["tp"] + report["fp"] + report["tn"] + report["fn"] == report["n"] == 32
+    assert len(report["reliability"]["count"]) == 15 and report["temperature"] > 0
+    for name in ("calibration.png", "roc.png", "pr.png", "learning_curves.png", "eval.json"):
+        assert (run / name).stat().st_size > 1000, name
+
+
+def test_imbalanced_training_does_not_collapse(tmp_path):
+    rows = make_rows(n_objects=4, poses_per_object=2, images_per_pose=4, grasps_per_image=8,
+                     size=16, positive_rate=0.2, seed=4)  # 256 rows, 20% positive
+    data = write_shards(tmp_path / "data", rows, rows_per_shard=64)
+    assert main(["fit", "--data", str(data), "--split", "datapoint", *BASE, "--aug", "none",
+                 "--out", str(tmp_path / "run"), "--steps", "60", "--seed", "1"]) == 0
+    best = json.loads((tmp_path / "run" / "metrics.json").read_text())["best"]
+    assert best["predicted_positive_rate"] > 0.1 and best["accuracy"] > 0.9
+
+
+def _error(capsys, argv):
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1
+    return err
+
+
+def test_cli_errors_for_degenerate_data(tmp_path, capsys):
+    fit = ["fit", *BASE, "--steps", "2"]
+    missing = _error(capsys, [*fit, "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "r0")])
+    assert "no such folder" in missing
+    (tmp_path / "empty").mkdir()
+    assert "manifest.json" in _error(capsys, [*fit, "--data", str(tmp_path / "empty"),
+                                              "--out", str(tmp_path / "r1")])
+    garbled = write_shards(tmp_path / "garbled", make_rows(size=16))
+    (garbled / "manifest.json").write_text("{not json")
+    assert "not a graspforge manifest" in _error(capsys, [*fit, "--data", str(garbled),
+                                                          "--out", str(tmp_path / "r2")])
+    rows = make_rows(size=16)
+    rows["label"][:] = 0
+    negative = write_shards(tmp_path / "negative", rows)
+    assert "every training label is negative" in _error(
+        capsys, [*fit, "--data", str(negative), "--out", str(tmp_path / "r3")])
+    one_object = write_shards(tmp_path / "one", {k: v[:32] for k, v in make_rows(size=16).items()})
+    assert "--split object" in _error(capsys, [*fit, "--split", "object", "--data", str(one_object),
+                                               "--out", str(tmp_path / "r4")])
+    mismatched = write_shards(tmp_path / "mismatch", make_rows(size=16))
+    manifest = json.loads((mismatched / "manifest.json").read_text())
+    manifest["config"]["crops"]["out_size"] = 32
+    (mismatched / "manifest.json").write_text(json.dumps(manifest))
+    assert "out_size 32" in _error(capsys, [*fit, "--data", str(mismatched), "--out", str(tmp_path / "r5")])
+    assert "--aug" in _error(capsys, [*fit, "--aug", "sym,blur", "--data", str(negative),
+                                      "--out", str(tmp_path / "r6")])
+    assert "--resume" in _error(capsys, ["fit", "--out", str(tmp_path / "r7"), "--resume"])
+    assert "run folder" in _error(capsys, ["eval", str(tmp_path / "r8")])

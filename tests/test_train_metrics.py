@@ -1,0 +1,54 @@
+"""AUC, AP, ECE and temperature scaling against hand-computed answers."""
+
+import numpy as np
+import pytest
+
+from train.metrics import (average_precision, expected_calibration_error, fit_temperature,
+                           reliability, roc_auc, summarise)
+
+
+def test_auc_and_ap_by_hand():
+    labels = np.array([0, 0, 1, 1])
+    scores = np.array([0.1, 0.4, 0.35, 0.8])
+    # positive/negative pairs ranked right: (0.35 > 0.1), (0.8 > 0.1), (0.8 > 0.4): 3 of 4
+    assert roc_auc(labels, scores) == pytest.approx(0.75)
+    # ranked 0.8(+) 0.4(-) 0.35(+) 0.1(-): precision 1 at recall 1/2, 2/3 at recall 1
+    assert average_precision(labels, scores) == pytest.approx(0.5 * 1 + 0.5 * 2 / 3)
+
+
+def test_auc_and_ap_with_ties():
+    labels = np.array([1, 0, 1, 0, 0])
+    assert roc_auc(labels, np.full(5, 0.3)) == pytest.approx(0.5)
+    assert average_precision(labels, np.full(5, 0.3)) == pytest.approx(0.4)
+    # a tie between one positive and one negative counts a half: (1 + 1 + 0.5 + 1 + 1 + 1) / 6
+    scores = np.array([0.9, 0.5, 0.5, 0.1, 0.2])
+    assert roc_auc(labels, scores) == pytest.approx(5.5 / 6)
+    # thresholds 0.9 (tp 1, fp 0) then 0.5 (tp 2, fp 1): 0.5 * 1 + 0.5 * 2/3
+    assert average_precision(labels, scores) == pytest.approx(0.5 + 0.5 * 2 / 3)
+    assert np.isnan(roc_auc(np.zeros(3), np.ones(3)))
+
+
+def test_ece_of_a_calibrated_predictor_is_zero_and_of_a_shifted_one_the_shift():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0.1, 0.8, 400_000)
+    labels = rng.random(p.shape) < p
+    assert expected_calibration_error(labels, p) < 0.005
+    assert expected_calibration_error(labels, p + 0.1) == pytest.approx(0.1, abs=0.005)
+    table = reliability(labels, p + 0.1)
+    assert len(table["count"]) == 15 and table["count"].sum() == len(p)
+
+
+def test_temperature_recovers_the_overconfidence_factor():
+    rng = np.random.default_rng(1)
+    margin = rng.normal(0, 2, 100_000)
+    labels = (rng.random(margin.shape) < 1 / (1 + np.exp(-margin))).astype(int)
+    logits = np.stack([np.zeros_like(margin), 3.0 * margin], 1)  # 3x overconfident
+    assert fit_temperature(labels, logits) == pytest.approx(3.0, rel=0.03)
+
+
+def test_summary_confusion_counts():
+    labels = np.array([1, 1, 0, 0, 0])
+    probs = np.array([0.9, 0.2, 0.7, 0.1, 0.4])
+    s = summarise(labels, probs)
+    assert (s["tp"], s["fn"], s["fp"], s["tn"]) == (1, 1, 1, 2)
+    assert s["accuracy"] == pytest.approx(0.6) and s["predicted_positive_rate"] == pytest.approx(0.4)

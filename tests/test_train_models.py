@@ -1,0 +1,96 @@
+"""The networks: layer structure, sizes, parameter/FLOP counts by hand, and that they learn."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from train.augment import normalise
+from train.models import GQCNN2, ImprovedGQCNN, build_model, describe
+from train_fixtures import make_rows
+
+
+@pytest.mark.parametrize("arch", ["gqcnn2", "improved"])
+@pytest.mark.parametrize("size", [32, 64, 96])
+def test_any_square_size(arch, size):
+    model = build_model(arch, size).eval()
+    with torch.no_grad():
+        out = model(torch.randn(2, 1, size, size), torch.randn(2, 1))
+    assert out.shape == (2, 2)
+
+
+def test_gqcnn2_counts_by_hand():
+    d = describe(GQCNN2(32), 32)
+    convs = (64 * 49 + 64) + (64 * 64 * 25 + 64) + 2 * (64 * 64 * 9 + 64)
+    fcs = (16 * 16 * 64 * 1024 + 1024) + (1 * 16 + 16) + (1040 * 1024 + 1024) + (1024 * 2 + 2)
+    assert d["params"] == convs + fcs
+    flops = 2 * (32 * 32 * 64 * 49 + 32 * 32 * 64 * 64 * 25 + 2 * 16 * 16 * 64 * 64 * 9
+                 + 16384 * 1024 + 16 + 1040 * 1024 + 1024 * 2)
+    assert d["flops"] == flops
+    assert [r[1] for r in d["layers"]][:4] == [(64, 32, 32), (64, 32, 32), (64, 16, 16), (64, 16, 16)]
+
+
+def test_gqcnn2_layers_as_the_paper():
+    model = GQCNN2(32)
+    kinds = [type(m) for m in model.image_tower]
+    assert kinds.count(nn.LocalResponseNorm) == 2 and kinds.count(nn.MaxPool2d) == 1
+    lrn = next(m for m in model.image_tower if isinstance(m, nn.LocalResponseNorm))
+    assert (lrn.size, lrn.alpha / lrn.size, lrn.beta, lrn.k) == (5, pytest.approx(2e-5), 0.75, 1.0)
+    two_pool = GQCNN2(32, second_pool=True)
+    assert [type(m) for m in two_pool.image_tower].count(nn.MaxPool2d) == 2
+    assert two_pool.fc3.in_features == 8 * 8 * 64 and model.fc3.in_features == 16 * 16 * 64
+
+
+def test_improved_structure():
+    model = ImprovedGQCNN(32)
+    convs = [m for m in model.modules() if isinstance(m, nn.Conv2d)]
+    norms = [m for m in model.modules() if isinstance(m, nn.BatchNorm2d)]
+    assert len(convs) == 7 and len(norms) == 7  # BatchNorm after every convolution
+    assert not any(isinstance(m, nn.LocalResponseNorm) for m in model.modules())
+    # the merge is a convolution over image features and the z map (8x8 after two pools)
+    merge = model.merged_tower[0]
+    assert isinstance(merge, nn.Conv2d) and merge.in_channels == 192 + ImprovedGQCNN.Z_CHANNELS
+    assert [type(m) for m in model.image_tower][-1] is nn.MaxPool2d
+    assert sum(isinstance(m, nn.Conv2d) for m in model.merged_tower) == 3  # merge + two more
+    d = describe(model, 32)
+    assert d["params"] > describe(GQCNN2(32), 32)["params"]  # more filters, more weights
+    model.eval()
+    image = torch.randn(4, 1, 32, 32)
+    with torch.no_grad():  # z reaches the output through the merge
+        assert not torch.allclose(model(image, torch.zeros(4, 1)), model(image, torch.ones(4, 1)))
+
+
+@pytest.mark.parametrize("arch", ["gqcnn2", "improved"])
+def test_overfits_a_tiny_imbalanced_dataset(arch):
+    rows = make_rows(n_objects=2, poses_per_object=2, images_per_pose=2, grasps_per_image=8,
+                     size=16, positive_rate=0.2, seed=1)  # 64 rows, 13 positive
+    depth, z = torch.from_numpy(rows["depth_ims"]), torch.from_numpy(rows["grasp_depth"])
+    labels = torch.from_numpy(rows["label"].astype(np.int64))
+    norm = {"pixel_mean": depth.mean().item(), "pixel_std": depth.std().item(),
+            "z_mean": z.mean().item(), "z_std": z.std().item()}
+    image, zn = normalise(depth, z, norm)
+    torch.manual_seed(0)
+    model = build_model(arch, 16)
+    prior = labels.float().mean().item()
+    with torch.no_grad():
+        model.head.bias.copy_(torch.tensor([0.0, math.log(prior / (1 - prior))]))
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    g = torch.Generator().manual_seed(0)
+    for step in range(300):
+        batch = torch.randperm(64, generator=g)[:32]
+        loss = F.cross_entropy(model(image[batch], zn[batch]), labels[batch])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if step % 10 == 9:
+            model.eval()
+            with torch.no_grad():
+                predicted = model(image, zn).argmax(1)
+            model.train()
+            if (predicted == labels).float().mean() > 0.95:
+                break
+    assert (predicted == labels).float().mean() > 0.95
+    assert (predicted[labels == 1] == 1).float().mean() > 0.9  # not collapsed to negative
