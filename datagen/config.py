@@ -19,7 +19,7 @@ from typing import Any
 class IngestConfig:
     scale_rule: str = "min_extent"  # "min_extent" | "max_extent" | "none": which extent is rescaled
     target_extent: float = 0.04  # metres; Dex-Net rescales the smallest bbox extent to 4 cm
-    max_faces: int = 20000  # meshes above this are simplified (quadric decimation) after repair
+    max_faces: int = 500000  # meshes above this are simplified (quadric decimation) after repair
 
 
 @dataclass

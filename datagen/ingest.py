@@ -92,13 +92,27 @@ def _voxel_remesh(mesh: trimesh.Trimesh, divisions: int = 128) -> trimesh.Trimes
     The pitch is 1/divisions of the largest extent, so gaps narrower than that are bridged;
     a mesh with larger openings stays open and is rejected by the caller.
     """
+    from scipy import ndimage
+
     pitch = mesh.extents.max() / divisions
+    # Surface voxels from a dense, fixed-seed surface sample (far faster than subdividing).
+    count = int(min(4e6, 8 * mesh.area / pitch**2)) + 1
+    points, _ = trimesh.sample.sample_surface(mesh, count, seed=0)
+    points = np.concatenate([points, mesh.vertices])
+    origin = mesh.bounds[0] - 2 * pitch
+    index = np.floor((points - origin) / pitch).astype(np.int64)
+    shape = index.max(axis=0) + 3
+    grid = np.zeros(shape, dtype=bool)
+    grid[index[:, 0], index[:, 1], index[:, 2]] = True
+    # One voxel of dilation seals diagonal leaks between sampled surface voxels before filling;
+    # the erosion afterwards gives the thickness back.
+    grid = ndimage.binary_dilation(grid)
+    grid = ndimage.binary_erosion(ndimage.binary_fill_holes(grid))
     try:
-        grid = mesh.voxelized(pitch).fill()
-        solid = grid.marching_cubes
+        solid = trimesh.voxel.ops.matrix_to_marching_cubes(grid, pitch=pitch)
     except Exception:
         return None
-    solid.apply_transform(grid.transform)
+    solid.apply_translation(origin + 0.5 * pitch)
     trimesh.repair.fix_normals(solid)
     if not solid.is_watertight or solid.volume <= 0:
         return None

@@ -72,9 +72,13 @@ def test_object_id_stable_for_content_and_config(tmp_path):
     assert other.mesh.extents.min() == pytest.approx(0.05)
 
 
-def test_cracked_stl_is_repaired(tmp_path):
-    obj = prepare_mesh(REPO / "meshes" / "bottle.stl")
-    assert obj.mesh.is_watertight and obj.mesh.volume > 0
+@pytest.mark.parametrize("name", ["bottle.stl", "cereal.stl"])
+def test_cracked_stl_is_repaired_into_a_filled_solid(name):
+    # These robosuite files have T-junctions and a few open edges; the voxel repair must give a
+    # solid (a convex bottle or box fills its hull), not a thin shell around an empty inside.
+    obj = prepare_mesh(REPO / "meshes" / name)
+    assert obj.mesh.is_watertight
+    assert obj.mesh.volume > 0.9 * obj.mesh.convex_hull.volume
 
 
 @pytest.mark.parametrize(
