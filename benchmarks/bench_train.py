@@ -1,0 +1,150 @@
+"""Training throughput of both GQ-CNNs, their FLOP utilisation, and the loader's rate.
+
+Prints, for this machine: float32 matmul rate (the FLOP/s reference), per model and device
+the training samples/s at batch 128 on 32 px crops (Adam step included) and the model FLOP/s
+(forward + backward ~ 3x forward FLOPs of train.models.describe) as a share of the matmul
+rate, then the loader's samples/s with every augmentation on over HDF5 shards written here
+(lzf, like datagen's default), against the slower model's training rate.
+
+    .venv/bin/python benchmarks/bench_train.py [--steps 6] [--rows 16384] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from datagen.schema import FIELDS, SCHEMA_VERSION, SHARD_PATTERN, empty_rows
+from train.augment import augment, normalise
+from train.config import AUGMENTATIONS
+from train.data import open_dataset
+from train.loader import BlockShuffleStream, make_loader
+from train.models import build_model, describe
+
+
+def best_of(trials: int, measure):
+    # the best of a few trials: other processes on a shared machine only ever slow a trial down
+    return max(measure() for _ in range(trials))
+
+
+def matmul_rate(device: torch.device, n: int = 2048, reps: int = 10) -> float:
+    """float32 FLOP/s of an n x n matmul on `device`."""
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    for _ in range(3):
+        a @ b
+    _sync(device)
+    start = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    _sync(device)
+    return 2 * n**3 * reps / (time.perf_counter() - start)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def training_rate(arch: str, device: torch.device, steps: int, batch: int = 128, size: int = 32):
+    """Samples/s of full training steps (forward, backward, Adam) on random inputs."""
+    model = build_model(arch, size).to(device, memory_format=torch.channels_last)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, weight_decay=1e-5)
+    image = torch.randn(batch, 1, size, size, device=device)
+    z = torch.randn(batch, 1, device=device)
+    label = torch.randint(0, 2, (batch,), device=device)
+    warmup = 2 if device.type == "cpu" else 10
+    for i in range(warmup + steps):
+        if i == warmup:
+            _sync(device)
+            start = time.perf_counter()
+        loss = F.cross_entropy(model(image, z), label)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+    _sync(device)
+    return batch * steps / (time.perf_counter() - start)
+
+
+def write_dataset(root: Path, rows: int, size: int = 32, per_shard: int = 4096) -> Path:
+    """A graspforge folder of `rows` random depth crops in lzf-compressed shards."""
+    import json
+
+    rng = np.random.default_rng(0)
+    (root / "shards").mkdir(parents=True)
+    shards = []
+    for k, start in enumerate(range(0, rows, per_shard)):
+        n = min(per_shard, rows - start)
+        data = empty_rows(size, n)
+        data["depth_ims"] = (0.7 + 0.01 * rng.random((n, size, size))).astype(np.float32)
+        data["grasp_depth"] = (0.68 + 0.01 * rng.random(n)).astype(np.float32)
+        data["label"] = (rng.random(n) < 0.2).astype(np.uint8)
+        data["object_id"] = np.full(n, k, dtype=np.int64)
+        data["pose_id"] = np.full(n, k, dtype=np.int64)
+        data["image_id"] = (start + np.arange(n)) // 16
+        name = f"shards/{SHARD_PATTERN.format(k)}"
+        with h5py.File(root / name, "w") as handle:
+            for field in FIELDS:
+                chunks = (min(256, n),) + data[field].shape[1:]
+                handle.create_dataset(field, data=data[field], chunks=chunks, compression="lzf")
+            handle.attrs["schema_version"] = SCHEMA_VERSION
+            handle.attrs["label_threshold"] = 0.002
+        shards.append({"file": name, "rows": n, "sha256": ""})
+    (root / "manifest.json").write_text(json.dumps({
+        "schema_version": SCHEMA_VERSION, "config": {"crops": {"out_size": size}},
+        "label_threshold": 0.002, "shards": shards, "totals": {"rows": rows}}))
+    return root
+
+
+def loader_rate(root: Path, workers: int, batch: int = 128) -> float:
+    """Samples/s of one shuffled epoch, all augmentations and normalisation applied."""
+    dataset = open_dataset(root)
+    stream = BlockShuffleStream(dataset, np.arange(len(dataset)), batch, shuffle=True, seed=0)
+    norm = {"pixel_mean": 0.705, "pixel_std": 0.003, "z_mean": 0.685, "z_std": 0.003}
+    rng = np.random.default_rng(0)
+    count, start = 0, time.perf_counter()
+    for depth, z, _ in make_loader(stream, workers):
+        depth, z = augment(depth, z, frozenset(AUGMENTATIONS), rng)
+        normalise(depth, z, norm)
+        count += len(z)
+    return count / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=6, help="timed training steps per model")
+    parser.add_argument("--rows", type=int, default=16384, help="rows in the loader's dataset")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--trials", type=int, default=3, help="best of this many trials")
+    args = parser.parse_args()
+    devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
+    slowest = float("inf")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads")
+    for device in devices:
+        peak = best_of(args.trials, lambda: matmul_rate(device))
+        print(f"{device.type}: float32 matmul {peak / 1e9:.1f} GFLOP/s")
+        for arch in ("gqcnn2", "improved"):
+            steps = args.steps if device.type == "cpu" else 50
+            flops = describe(build_model(arch, 32), 32)["flops"]
+            rate = best_of(args.trials, lambda: training_rate(arch, device, steps))
+            used = 3 * flops * rate
+            print(f"  {arch:9s} {flops / 1e6:7.1f} MFLOP/sample forward  train {rate:8.1f} samples/s"
+                  f"  {used / 1e9:7.1f} GFLOP/s = {100 * used / peak:5.1f}% of matmul")
+            if device.type == "cpu":
+                slowest = min(slowest, rate)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = write_dataset(Path(tmp) / "data", args.rows)
+        loader_rate(root, args.workers)  # warm the page cache: steady-state reads
+        rate = best_of(args.trials, lambda: loader_rate(root, args.workers))
+    print(f"loader: {rate:.0f} samples/s with sym,mult,multz,gp ({args.workers} workers, "
+          f"{args.rows} rows, lzf shards) = {rate / slowest:.1f}x the slowest CPU training rate")
+
+
+if __name__ == "__main__":
+    main()
