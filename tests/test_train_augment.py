@@ -6,6 +6,9 @@ import torch
 
 from train.augment import augment, normalise
 from train.config import TrainConfig
+from train_fixtures import one_torch_thread
+
+_one_thread = pytest.fixture(autouse=True)(one_torch_thread)
 
 
 @pytest.fixture

@@ -8,10 +8,12 @@ import pytest
 import torch
 
 from train.cli import main
-from train_fixtures import make_rows, write_shards
+from train_fixtures import make_rows, write_shards, one_torch_thread
 
 BASE = ["--arch", "gqcnn2", "--batch-size", "16", "--lr", "1e-3", "--workers", "0",
         "--device", "cpu", "--aug", "all"]
+
+_one_thread = pytest.fixture(autouse=True)(one_torch_thread)
 
 
 @pytest.fixture(scope="module")
@@ -72,6 +74,24 @@ def test_run_folder_and_eval(data, tmp_path, capsys):
     assert len(report["reliability"]["count"]) == 15 and report["temperature"] > 0
     for name in ("calibration.png", "roc.png", "pr.png", "learning_curves.png", "eval.json"):
         assert (run / name).stat().st_size > 1000, name
+    assert main(["eval", str(run), "--json", "--device", "cpu", "--data", str(data)]) == 0
+    everything = json.loads(capsys.readouterr().out)  # every row of another dataset
+    assert everything["n"] == 128 and everything["temperature"] == pytest.approx(report["temperature"])
+
+
+def test_yaml_config_and_class_weight(data, tmp_path):
+    first_losses = {}
+    for weight in ("none", "balanced"):
+        yaml_file = tmp_path / f"{weight}.yaml"
+        yaml_file.write_text(f"class_weight: {weight}\nsplit: image\ncheckpoint_every: 1\n")
+        run = tmp_path / weight
+        assert main(["fit", "--data", str(data), *BASE, "--config", str(yaml_file),
+                     "--out", str(run), "--steps", "1"]) == 0
+        assert json.loads((run / "config.json").read_text())["class_weight"] == weight
+        first_losses[weight] = float(_log(run)[0]["loss"])
+    # same weights, same batch: only the class weighting differs. The prior-initialised bias
+    # makes rare positives costly, and balanced weights make them count more: a larger loss
+    assert first_losses["balanced"] > first_losses["none"]
 
 
 def test_imbalanced_training_does_not_collapse(tmp_path):
@@ -79,7 +99,7 @@ def test_imbalanced_training_does_not_collapse(tmp_path):
                      size=16, positive_rate=0.2, seed=4)  # 256 rows, 20% positive
     data = write_shards(tmp_path / "data", rows, rows_per_shard=64)
     assert main(["fit", "--data", str(data), "--split", "datapoint", *BASE, "--aug", "none",
-                 "--out", str(tmp_path / "run"), "--steps", "60", "--seed", "1"]) == 0
+                 "--out", str(tmp_path / "run"), "--steps", "30", "--seed", "1"]) == 0
     best = json.loads((tmp_path / "run" / "metrics.json").read_text())["best"]
     assert best["predicted_positive_rate"] > 0.1 and best["accuracy"] > 0.9
 

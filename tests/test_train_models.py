@@ -10,7 +10,9 @@ from torch import nn
 
 from train.augment import normalise
 from train.models import GQCNN2, ImprovedGQCNN, build_model, describe
-from train_fixtures import make_rows
+from train_fixtures import make_rows, one_torch_thread
+
+_one_thread = pytest.fixture(autouse=True)(one_torch_thread)
 
 
 @pytest.mark.parametrize("arch", ["gqcnn2", "improved"])

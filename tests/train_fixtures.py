@@ -97,3 +97,16 @@ def write_dexnet(root: Path, rows: dict[str, np.ndarray], per_file: int = 30,
               "fields": {name: {"dtype": str(arr.dtype)} for name, arr in fields.items()}}
     (root / "config.json").write_text(json.dumps(config))
     return root
+
+
+def one_torch_thread():
+    """Generator for an autouse fixture: run a test with one torch thread, then restore.
+
+    The tests' tensors are tiny, and on a loaded 2-core machine two spinning OpenMP threads
+    make them several times slower than one."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
