@@ -108,10 +108,8 @@ def _voxel_remesh(mesh: trimesh.Trimesh, divisions: int = 128) -> trimesh.Trimes
     # the erosion afterwards gives the thickness back.
     grid = ndimage.binary_dilation(grid)
     grid = ndimage.binary_erosion(ndimage.binary_fill_holes(grid))
-    try:
-        solid = trimesh.voxel.ops.matrix_to_marching_cubes(grid, pitch=pitch)
-    except Exception:
-        return None
+    # Marching cubes comes from scikit-image (a dependency); a failure here means no surface.
+    solid = trimesh.voxel.ops.matrix_to_marching_cubes(grid, pitch=pitch)
     solid.apply_translation(origin + 0.5 * pitch)
     trimesh.repair.fix_normals(solid)
     if not solid.is_watertight or solid.volume <= 0:
