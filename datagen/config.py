@@ -127,7 +127,8 @@ class ConfigError(ValueError):
     """A config file or override a user wrote is wrong; the message says how."""
 
 
-def _merge(instance: Any, values: dict[str, Any], where: str) -> Any:
+def merge_config(instance: Any, values: dict[str, Any], where: str) -> Any:
+    """A copy of the config dataclass `instance` with `values` (nested dict) applied."""
     if not isinstance(values, dict):
         raise ConfigError(f"{where}: expected a mapping, got {type(values).__name__}.")
     known = {f.name: f for f in dataclasses.fields(instance)}
@@ -139,7 +140,7 @@ def _merge(instance: Any, values: dict[str, Any], where: str) -> Any:
             )
         current = getattr(instance, key)
         if dataclasses.is_dataclass(current):
-            changes[key] = _merge(current, value, f"{where}.{key}")
+            changes[key] = merge_config(current, value, f"{where}.{key}")
         else:
             expected = type(current)
             if expected is float and isinstance(value, int) and not isinstance(value, bool):
@@ -153,14 +154,15 @@ def _merge(instance: Any, values: dict[str, Any], where: str) -> Any:
 
 
 def from_dict(values: dict[str, Any], base: BuildConfig | None = None) -> BuildConfig:
-    return _merge(base or BuildConfig(), values, "config")
+    return merge_config(base or BuildConfig(), values, "config")
 
 
-def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> BuildConfig:
-    """Defaults, then the YAML file at `path` (if any), then `overrides` (nested dict)."""
+def load_yaml_config(base: Any, path: str | Path | None,
+                     overrides: dict[str, Any] | None = None) -> Any:
+    """`base` (a config dataclass), then the YAML file at `path` (if any), then `overrides`."""
     import yaml
 
-    config = BuildConfig()
+    config = base
     if path is not None:
         path = Path(path)
         if not path.is_file():
@@ -170,9 +172,14 @@ def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None
         except yaml.YAMLError as exc:
             raise ConfigError(f"--config {path}: not valid YAML ({exc}).") from None
         try:
-            config = from_dict(values, config)
+            config = merge_config(config, values, "config")
         except ConfigError as exc:
             raise ConfigError(f"--config {path}: {exc}") from None
     if overrides:
-        config = from_dict(overrides, config)
+        config = merge_config(config, overrides, "flags")
     return config
+
+
+def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> BuildConfig:
+    """Defaults, then the YAML file at `path` (if any), then `overrides` (nested dict)."""
+    return load_yaml_config(BuildConfig(), path, overrides)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from datagen.config import ConfigError, _merge
+from datagen.config import ConfigError, load_yaml_config, merge_config
 
 SPLITS = ("image", "pose", "object", "datapoint")
 ARCHS = ("gqcnn2", "improved")
@@ -107,24 +107,7 @@ def validate(config: TrainConfig) -> TrainConfig:
 
 def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> TrainConfig:
     """Defaults, then the YAML file at `path` (if any), then `overrides` (flat dict of keys)."""
-    import yaml
-
-    config = TrainConfig()
-    if path is not None:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(f"--config {path}: no such file; give the path of a YAML file.")
-        try:
-            values = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"--config {path}: not valid YAML ({exc}).") from None
-        try:
-            config = _merge(config, values, "config")
-        except ConfigError as exc:
-            raise ConfigError(f"--config {path}: {exc}") from None
-    if overrides:
-        config = _merge(config, overrides, "flags")
-    return validate(config)
+    return validate(load_yaml_config(TrainConfig(), path, overrides))
 
 
 def read_run_config(run: str | Path) -> TrainConfig:
@@ -136,4 +119,4 @@ def read_run_config(run: str | Path) -> TrainConfig:
         raise ConfigError(f"{path}: not found; give a run folder written by `train fit`.") from None
     except json.JSONDecodeError:
         raise ConfigError(f"{path}: not valid JSON; the run folder is damaged.") from None
-    return validate(_merge(TrainConfig(), values, str(path)))
+    return validate(merge_config(TrainConfig(), values, str(path)))
