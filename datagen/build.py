@@ -13,7 +13,6 @@ from __future__ import annotations
 import os
 import platform
 import shutil
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -25,7 +24,7 @@ import numpy as np
 from . import __version__
 from .config import BuildConfig
 from .ingest import MeshRejected, list_meshes, object_id_for, prepare_mesh
-from .schema import FIELDS, MANIFEST_NAME, SCHEMA_VERSION, SHARD_DIR, empty_rows
+from .schema import FIELDS, MANIFEST_NAME, SCHEMA_VERSION, SHARD_DIR
 from .seeding import derive_id, stage_rng
 from .shards import read_manifest, shard_path, write_json_atomic, write_shard
 
