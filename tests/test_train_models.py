@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from train.augment import normalise
-from train.models import GQCNN2, ImprovedGQCNN, build_model, describe
+from train.models import GQCNN2, ChannelLRN, ImprovedGQCNN, build_model, describe
 from train_fixtures import make_rows, one_torch_thread
 
 _one_thread = pytest.fixture(autouse=True)(one_torch_thread)
@@ -38,8 +38,8 @@ def test_gqcnn2_counts_by_hand():
 def test_gqcnn2_layers_as_the_paper():
     model = GQCNN2(32)
     kinds = [type(m) for m in model.image_tower]
-    assert kinds.count(nn.LocalResponseNorm) == 2 and kinds.count(nn.MaxPool2d) == 1
-    lrn = next(m for m in model.image_tower if isinstance(m, nn.LocalResponseNorm))
+    assert kinds.count(ChannelLRN) == 2 and kinds.count(nn.MaxPool2d) == 1
+    lrn = next(m for m in model.image_tower if isinstance(m, ChannelLRN))
     assert (lrn.size, lrn.alpha / lrn.size, lrn.beta, lrn.k) == (5, pytest.approx(2e-5), 0.75, 1.0)
     two_pool = GQCNN2(32, second_pool=True)
     assert [type(m) for m in two_pool.image_tower].count(nn.MaxPool2d) == 2
@@ -51,7 +51,7 @@ def test_improved_structure():
     convs = [m for m in model.modules() if isinstance(m, nn.Conv2d)]
     norms = [m for m in model.modules() if isinstance(m, nn.BatchNorm2d)]
     assert len(convs) == 7 and len(norms) == 7  # BatchNorm after every convolution
-    assert not any(isinstance(m, nn.LocalResponseNorm) for m in model.modules())
+    assert not any(isinstance(m, (nn.LocalResponseNorm, ChannelLRN)) for m in model.modules())
     # the merge is a convolution over image features and the z map (8x8 after two pools)
     merge = model.merged_tower[0]
     assert isinstance(merge, nn.Conv2d) and merge.in_channels == 192 + ImprovedGQCNN.Z_CHANNELS
@@ -96,3 +96,16 @@ def test_overfits_a_tiny_imbalanced_dataset(arch):
                 break
     assert (predicted == labels).float().mean() > 0.95
     assert (predicted[labels == 1] == 1).float().mean() > 0.9  # not collapsed to negative
+
+
+def test_channel_lrn_equals_torch_local_response_norm():
+    from train.models import ChannelLRN
+
+    torch.manual_seed(0)
+    x = torch.randn(4, 64, 8, 8, dtype=torch.float64) * 3
+    reference = torch.nn.LocalResponseNorm(5, alpha=1e-4, beta=0.75, k=1.0)(x)
+    torch.testing.assert_close(ChannelLRN(64)(x), reference, rtol=1e-12, atol=1e-12)
+    # The edge channels see a zero-padded window, as in torch.
+    x = torch.randn(2, 7, 3, 3, dtype=torch.float64) * 50
+    torch.testing.assert_close(ChannelLRN(7, 5, alpha=0.1, beta=0.5, k=2.0)(x),
+                               torch.nn.LocalResponseNorm(5, 0.1, 0.5, 2.0)(x))
