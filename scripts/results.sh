@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# The experiments behind docs/results.md: one dataset from all bundled meshes, then GQ-CNN runs
+# that compare architectures, augmentation and splits. Resumable: run it again after an
+# interruption and the build and each unfinished run continue where they stopped.
+#   bash scripts/results.sh [STEPS]   (default 600 optimizer steps of batch 128 per run)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+export PATH="$PWD/.venv/bin:$PATH"
+steps=${1:-600}
+data=data/results
+datagen build --meshes meshes --out "$data" --images-per-pose 10 --quiet
+datagen stats "$data" --json > "$data/stats.json"
+
+run() {  # run NAME ARGS...: fit (or resume) runs/results/NAME, then evaluate it
+  local name=$1; shift
+  local out=runs/results/$name
+  if [ -f "$out/last.pt" ]; then
+    train fit --out "$out" --resume
+  else
+    train fit --data "$data" --out "$out" --steps "$steps" --seed 0 "$@"
+  fi
+  train eval "$out" --json > "$out/eval.json"
+  train eval "$out"
+}
+run improved-none-datapoint --arch improved --aug none --split datapoint
+run improved-all-datapoint  --arch improved --aug all  --split datapoint
+run gqcnn2-none-datapoint   --arch gqcnn2   --aug none --split datapoint
+run improved-all-object     --arch improved --aug all  --split object
