@@ -6,6 +6,9 @@ the order of the sorted mesh files, so the dataset depends only on the seed and 
 the worker count or on which object finishes first. After every shard the manifest records the
 cursor (next object, rows of it already written); a killed build, run again, restarts from that
 cursor and reuses whatever staging files are whole, and the result equals an uninterrupted build.
+
+A build may be one part of a dataset spread over several machines (`part=(I, N)`: the objects
+whose index in the mesh list is I modulo N); `datagen merge` (datagen/merge.py) joins the parts.
 """
 
 from __future__ import annotations
@@ -210,8 +213,9 @@ def _versions() -> dict:
             "open3d": open3d.__version__, "h5py": h5py.__version__}
 
 
-def _new_manifest(config: BuildConfig, meshes: list[Path]) -> dict:
-    return {
+def _new_manifest(config: BuildConfig, meshes: list[Path],
+                  part: tuple[int, int] | None = None) -> dict:
+    manifest = {
         "schema_version": SCHEMA_VERSION,
         "graspforge_version": __version__,
         "versions": _versions(),
@@ -227,10 +231,21 @@ def _new_manifest(config: BuildConfig, meshes: list[Path]) -> dict:
         "shards": [],
         "totals": {},
     }
+    if part is not None:  # only part builds carry the key: a whole build's manifest is unchanged
+        manifest["part"] = list(part)
+    return manifest
 
 
-def _open_output(out: Path, config: BuildConfig, meshes: list[Path]) -> dict:
-    """The manifest to continue from: new, or an earlier interrupted build with this config."""
+def _part_text(part) -> str:
+    return "no --part" if part is None else f"--part {part[0]}/{part[1]}"
+
+
+def _open_output(out: Path, config: BuildConfig, meshes: list[Path],
+                 part: tuple[int, int] | None = None) -> dict:
+    """The manifest to continue from: new, or an earlier interrupted build with this config.
+
+    `meshes` is the whole mesh list (of every part); a part build also has to match `part`.
+    """
     manifest_path = out / MANIFEST_NAME
     if manifest_path.exists():
         manifest = read_manifest(out)
@@ -244,6 +259,12 @@ def _open_output(out: Path, config: BuildConfig, meshes: list[Path]) -> dict:
                 f"--out {out} was built from another set of meshes; use a new --out folder, "
                 "or the same --meshes and --max-objects to resume it."
             )
+        recorded = manifest.get("part")
+        if (None if recorded is None else tuple(recorded)) != part:
+            raise BuildError(
+                f"--out {out} holds a build with {_part_text(recorded)}, not {_part_text(part)}; "
+                "use a new --out folder for each part, or the same --part to resume it."
+            )
         # Anything beyond the recorded shards is from the interrupted run: drop it.
         listed = {entry["file"] for entry in manifest["shards"]}
         for path in (out / SHARD_DIR).glob("*"):
@@ -255,7 +276,7 @@ def _open_output(out: Path, config: BuildConfig, meshes: list[Path]) -> dict:
             f"--out {out} exists and is not a graspforge dataset; give an empty or new folder."
         )
     out.mkdir(parents=True, exist_ok=True)
-    manifest = _new_manifest(config, meshes)
+    manifest = _new_manifest(config, meshes, part)
     write_json_atomic(manifest_path, manifest)
     return manifest
 
@@ -278,9 +299,28 @@ def _totals(manifest: dict) -> dict:
     }
 
 
+def check_part(part: tuple[int, int] | None, num_meshes: int | None = None) -> None:
+    """Raise BuildError unless `part` is None or (I, N) with 0 <= I < N (and N <= num_meshes)."""
+    if part is None:
+        return
+    index, count = part
+    if count < 1 or not 0 <= index < count:
+        raise BuildError(f"--part {index}/{count}: give I/N with N >= 1 and 0 <= I < N, "
+                         "e.g. --part 0/4.")
+    if num_meshes is not None and count > num_meshes:
+        raise BuildError(f"--part {index}/{count}: only {num_meshes} meshes, so some parts would "
+                         f"be empty; split into at most {num_meshes} parts.")
+
+
 def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
-                  workers: int | None = None, progress: bool = True) -> dict:
-    """Build (or resume) the dataset in `out` from the meshes in `meshes_dir`; returns the manifest."""
+                  workers: int | None = None, progress: bool = True,
+                  part: tuple[int, int] | None = None) -> dict:
+    """Build (or resume) the dataset in `out` from the meshes in `meshes_dir`; returns the manifest.
+
+    part : (I, N) or None. With a part, only the meshes whose index in the (sorted,
+    max_objects-limited) list is I modulo N are built; the manifest keeps the whole list in
+    `meshes`, records `part`, and its `objects` and `cursor` count this part's meshes only.
+    """
     from tqdm import tqdm
 
     out = Path(out)
@@ -289,7 +329,10 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
         meshes = meshes[: config.max_objects]
     if not meshes:
         raise BuildError(f"--meshes {meshes_dir}: no mesh files (.obj .stl .ply .off .glb) in it.")
-    manifest = _open_output(out, config, meshes)
+    check_part(part, len(meshes))
+    manifest = _open_output(out, config, meshes, part)
+    if part is not None:
+        meshes = meshes[part[0]::part[1]]
     staging_dir = out / STAGING
     staging_dir.mkdir(exist_ok=True)
     for stale in staging_dir.glob("*.tmp"):

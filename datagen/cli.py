@@ -1,4 +1,4 @@
-"""The `datagen` command: build, stats, show, export (docs/cli.md)."""
+"""The `datagen` command: build, merge, stats, show, export (docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -27,7 +27,17 @@ def _parser() -> argparse.ArgumentParser:
     build.add_argument("--grasps-per-object", type=int, default=None,
                        help="antipodal grasps kept per object (default 100)")
     build.add_argument("--rows-per-shard", type=int, default=None, help="rows per HDF5 shard")
+    build.add_argument("--part", default=None, metavar="I/N",
+                       help="build only the meshes whose index is I modulo N (one part of a "
+                            "split build; join the parts with `datagen merge`)")
     build.add_argument("--quiet", action="store_true", help="no progress bar or summary table")
+
+    merge = sub.add_parser("merge", help="join the parts of a split build (--part) as one dataset")
+    merge.add_argument("out", help="new or empty folder for the merged dataset")
+    merge.add_argument("parts", nargs="+", metavar="PART_DIR", help="--out folder of each part")
+    merge.add_argument("--allow-partial", action="store_true",
+                       help="merge the parts given even if some of the N are missing")
+    merge.add_argument("--quiet", action="store_true", help="no summary table")
 
     stats = sub.add_parser("stats", help="counts, label balance, per-object summary")
     stats.add_argument("dataset")
@@ -66,8 +76,17 @@ def _check_positive(name: str, value: int | None, allow_zero: bool = False) -> N
         raise ValueError(f"{name} {value}: give a positive number.")
 
 
+def _parse_part(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    index, slash, count = text.partition("/")
+    if not (slash and index.strip().isdigit() and count.strip().isdigit()):
+        raise ValueError(f"--part {text}: give I/N, e.g. --part 0/4 for the first of 4 parts.")
+    return int(index), int(count)
+
+
 def _build(args) -> int:
-    from .build import build_dataset, format_summary
+    from .build import build_dataset, check_part, format_summary
     from .config import load_config
 
     _check_positive("--workers", args.workers)
@@ -75,11 +94,13 @@ def _build(args) -> int:
     _check_positive("--grasps-per-object", args.grasps_per_object)
     _check_positive("--rows-per-shard", args.rows_per_shard)
     _check_positive("--max-objects", args.max_objects, allow_zero=True)
+    part = _parse_part(args.part)
+    check_part(part)
     config = load_config(args.config, _overrides(args))
     start = time.perf_counter()
     try:
         manifest = build_dataset(args.meshes, args.out, config, workers=args.workers,
-                                 progress=not args.quiet)
+                                 progress=not args.quiet, part=part)
     except KeyboardInterrupt:
         print(f"\ninterrupted: the shards written so far are kept in {args.out}; run the same "
               "command again to resume.", file=sys.stderr)
@@ -87,9 +108,22 @@ def _build(args) -> int:
     if not args.quiet:
         print(format_summary(manifest, time.perf_counter() - start))
     if manifest["totals"]["datapoints"] == 0:
-        print(f"no object in {args.meshes} produced datapoints; see the reasons above.",
+        where = f"--part {args.part} of {args.meshes}" if part else str(args.meshes)
+        print(f"no object in {where} produced datapoints; see the reasons above.",
               file=sys.stderr)
         return 1
+    return 0
+
+
+def _merge(args) -> int:
+    from .build import format_summary
+    from .merge import merge_parts
+
+    manifest = merge_parts(args.out, args.parts, allow_partial=args.allow_partial,
+                           warn=lambda text: print(f"warning: {text}", file=sys.stderr))
+    if not args.quiet:
+        print(format_summary(manifest))
+    print(f"wrote {args.out}")
     return 0
 
 
@@ -124,7 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     from .shards import DatasetError
 
     args = _parser().parse_args(argv)
-    handlers = {"build": _build, "stats": _stats, "show": _show, "export": _export}
+    handlers = {"build": _build, "merge": _merge, "stats": _stats, "show": _show,
+                "export": _export}
     try:
         return handlers[args.command](args)
     except (BuildError, ConfigError, DatasetError, FileNotFoundError, ValueError) as exc:

@@ -1,0 +1,207 @@
+"""`datagen merge`: the parts of a build split over machines (`build --part I/N`) as one dataset.
+
+Part I of N holds the objects at indices I, I + N, I + 2N, ... of the mesh list, in that order,
+and their rows in its shards. The merge walks the objects in global order, takes each one's rows
+from its part (every part is read front to back, one shard open at a time) and cuts them into
+shards of the config's rows_per_shard as a single build does, so the shards are byte-identical to
+those of a single-machine build with the same config and seed. Shards are written under temporary
+names and renamed; the manifest is written last, so a folder without one is an unfinished merge.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import h5py
+import numpy as np
+
+from .build import _totals
+from .schema import FIELDS, MANIFEST_NAME, SHARD_DIR
+from .shards import (DatasetError, file_sha256, read_manifest, shard_files, shard_path,
+                     write_json_atomic, write_shard)
+
+
+@dataclass
+class _Part:
+    folder: Path
+    manifest: dict
+    index: int  # I of --part I/N
+    count: int  # N
+    shards: list[Path] = field(default_factory=list)
+
+
+def _mesh_names(manifest: dict) -> list[str]:
+    # Nodes may mount the mesh folder at different paths; object ids hash file content anyway.
+    return [Path(p).name for p in manifest.get("meshes", [])]
+
+
+def _open_part(folder: Path) -> _Part:
+    """A part folder's manifest, checked to be a whole part build whose shards all exist."""
+    if not folder.is_dir():
+        raise DatasetError(f"PART_DIR {folder}: no such folder; give the --out folder of a "
+                           "`datagen build --part I/N`.")
+    manifest = read_manifest(folder)
+    part = manifest.get("part")
+    if part is None:
+        raise DatasetError(f"PART_DIR {folder} is a whole dataset, not a part; merge folders "
+                           "built with `datagen build --part I/N`.")
+    index, count = (int(v) for v in part)
+    if not manifest.get("complete"):
+        raise DatasetError(f"PART_DIR {folder} (part {index}/{count}) is an unfinished build; run "
+                           f"its `datagen build ... --part {index}/{count}` again to finish it.")
+    files = manifest["meshes"][index::count]
+    names = [Path(o["file"]).name for o in manifest["objects"]]
+    rows = sum(entry["rows"] for entry in manifest["shards"])
+    if names != [Path(f).name for f in files] or rows != sum(
+            o["datapoints"] for o in manifest["objects"]):
+        raise DatasetError(f"PART_DIR {folder}: its manifest's objects or shard rows do not match "
+                           f"part {index}/{count} of its mesh list; rebuild that part.")
+    return _Part(folder, manifest, index, count, shard_files(folder, manifest))
+
+
+def check_parts(part_dirs: list[str | Path]) -> tuple[list[_Part], list[int]]:
+    """The parts in part order and the indices I missing from 0..N-1; DatasetError if they are
+    not parts of one build (another config, schema version, mesh list or N, or a part twice)."""
+    if not part_dirs:
+        raise DatasetError("no PART_DIR given; name the --out folder of every part.")
+    parts = [_open_part(Path(folder)) for folder in part_dirs]
+    first = parts[0]
+    seen: dict[int, Path] = {}
+    for part in parts:
+        if part.manifest["config_hash"] != first.manifest["config_hash"]:
+            raise DatasetError(f"PART_DIR {part.folder} was built with another config or seed "
+                               f"than {first.folder}; merge only the parts of one build.")
+        if part.manifest["schema_version"] != first.manifest["schema_version"]:
+            raise DatasetError(f"PART_DIR {part.folder} has schema version "
+                               f"{part.manifest['schema_version']}, {first.folder} has "
+                               f"{first.manifest['schema_version']}; rebuild it with one version.")
+        if _mesh_names(part.manifest) != _mesh_names(first.manifest):
+            raise DatasetError(f"PART_DIR {part.folder} was built from another mesh list than "
+                               f"{first.folder}; build every part with the same --meshes files "
+                               "and --max-objects.")
+        if part.count != first.count:
+            raise DatasetError(f"PART_DIR {part.folder} is part {part.index}/{part.count} but "
+                               f"{first.folder} is part {first.index}/{first.count}; merge the "
+                               "parts of one split.")
+        if part.index in seen:
+            raise DatasetError(f"PART_DIR {part.folder} and {seen[part.index]} are both part "
+                               f"{part.index}/{part.count}; give each part once.")
+        seen[part.index] = part.folder
+    missing = sorted(set(range(first.count)) - set(seen))
+    return sorted(parts, key=lambda p: p.index), missing
+
+
+class _PartRows:
+    """The rows of one part, read front to back; only the current shard is open."""
+
+    def __init__(self, part: _Part):
+        self.part = part
+        self.entries = part.manifest["shards"]
+        self.shard = -1
+        self.handle = None
+        self.at = 0  # next row of the open shard
+
+    def take(self, n: int) -> Iterator[dict[str, np.ndarray]]:
+        """The next n rows, as slices that each lie within one shard."""
+        while n > 0:
+            if self.handle is None or self.at == self.entries[self.shard]["rows"]:
+                self._next_shard()
+            stop = min(self.at + n, self.entries[self.shard]["rows"])
+            yield {name: self.handle[name][self.at:stop] for name in FIELDS}
+            n -= stop - self.at
+            self.at = stop
+
+    def _next_shard(self) -> None:
+        self.close()
+        self.shard += 1
+        path, entry = self.part.shards[self.shard], self.entries[self.shard]
+        if file_sha256(path) != entry["sha256"]:
+            raise DatasetError(f"PART_DIR {self.part.folder}: {entry['file']} does not match its "
+                               "sha256 in the manifest (a damaged or partial copy); copy or "
+                               "rebuild that part.")
+        self.handle = h5py.File(path, "r")
+        self.at = 0
+
+    def close(self) -> None:
+        if self.handle is not None:
+            self.handle.close()
+            self.handle = None
+
+
+def merge_parts(out: str | Path, part_dirs: list[str | Path], allow_partial: bool = False,
+                warn: Callable[[str], None] | None = None) -> dict:
+    """Merge the part folders of one split build into the new dataset `out`; returns its manifest.
+
+    Every part of 0..N-1 must be given, unless `allow_partial` (then `warn` hears which are
+    missing and the dataset holds the objects of the parts given, in global order).
+    """
+    out = Path(out)
+    parts, missing = check_parts(part_dirs)
+    count = parts[0].count
+    if missing:
+        names = ", ".join(f"{i}/{count}" for i in missing)
+        if not allow_partial:
+            raise DatasetError(f"part {names} missing: give the folder of every part, or "
+                               "--allow-partial to merge only the parts given.")
+        if warn is not None:
+            warn(f"part {names} missing; merging only the {len(parts)} parts given.")
+    if warn is not None and len({(p.manifest.get("graspforge_version"),
+                                  str(p.manifest.get("versions"))) for p in parts}) > 1:
+        warn("the parts were built with different package versions; the manifest records "
+             f"those of {parts[0].folder}.")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise DatasetError(f"OUT {out} exists and is not empty; give a new or empty folder "
+                           "(one without manifest.json is an unfinished merge: delete it).")
+
+    base = parts[0].manifest
+    config = base["config"]
+    rows_per_shard = config["shards"]["rows_per_shard"]
+    by_index = {part.index: part for part in parts}
+    readers = {part.index: _PartRows(part) for part in parts}
+    meshes, objects, shards = [], [], []
+    pending: list[dict[str, np.ndarray]] = []  # rows not yet in a shard, in order
+    pending_rows = 0
+
+    def write_next_shard(n: int) -> None:
+        nonlocal pending, pending_rows
+        rows = {name: np.concatenate([chunk[name] for chunk in pending]) for name in FIELDS}
+        shard_rows = {name: arr[:n] for name, arr in rows.items()}
+        rest = {name: arr[n:] for name, arr in rows.items()}
+        target = shard_path(out, len(shards))
+        sha = write_shard(target, shard_rows, base["out_size"], base["label_threshold"],
+                          config["shards"]["compression"])
+        shards.append({"file": f"{SHARD_DIR}/{target.name}", "rows": int(n), "sha256": sha})
+        pending = [rest] if len(rest["label"]) else []
+        pending_rows -= n
+
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        for global_index, mesh in enumerate(base["meshes"]):
+            part = by_index.get(global_index % count)
+            if part is None:
+                continue
+            summary = part.manifest["objects"][global_index // count]
+            for chunk in readers[part.index].take(summary["datapoints"]):
+                if np.any(chunk["object_id"] != summary["object_id"]):
+                    raise DatasetError(f"PART_DIR {part.folder}: the rows of {summary['name']} "
+                                       "in its shards carry another object_id; rebuild that part.")
+                pending.append(chunk)
+                pending_rows += len(chunk["label"])
+                while pending_rows >= rows_per_shard:
+                    write_next_shard(rows_per_shard)
+            meshes.append(mesh)
+            objects.append(summary)
+        if pending_rows:
+            write_next_shard(pending_rows)  # the last, shorter shard
+    finally:
+        for reader in readers.values():
+            reader.close()
+
+    manifest = {key: value for key, value in base.items() if key != "part"}
+    manifest.update(meshes=meshes, complete=True, cursor={"object": len(meshes), "row": 0},
+                    objects=objects, shards=shards)
+    manifest["totals"] = _totals(manifest)
+    write_json_atomic(out / MANIFEST_NAME, manifest)
+    return manifest
