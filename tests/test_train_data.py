@@ -49,6 +49,26 @@ def test_dexnet_reader(rows, tmp_path, object_key):
     np.testing.assert_array_equal(ds.ids["image_id"], rows["image_id"])
 
 
+def test_dexnet_reader_honours_an_exported_label_threshold(rows, tmp_path):
+    rows = dict(rows)
+    quality = np.full(len(rows["label"]), 0.001, dtype=np.float32)
+    quality[:3] = [0.003, 0.0045, 0.006]
+    rows["robust_quality"] = quality
+    root = write_dexnet(tmp_path, rows, per_file=50)
+    np.testing.assert_array_equal(open_dataset(root).labels[:4], [1, 1, 1, 0])  # Dex-Net's 0.002
+    # `datagen export` writes the dataset's own threshold into metadata.json
+    (root / "metadata.json").write_text(json.dumps({"label_threshold": 0.004}))
+    ds = open_dataset(root)
+    assert ds.label_threshold == 0.004 and ds.labels.sum() == 2
+    np.testing.assert_array_equal(ds.labels[:4], [0, 1, 1, 0])
+    np.testing.assert_array_equal(ds.read(0, 0, 4)["label"], [0, 1, 1, 0])  # what training reads
+    (root / "metadata.json").write_text(json.dumps({"label_threshold": None}))
+    assert open_dataset(root).label_threshold == 0.002
+    (root / "metadata.json").write_text("{oops")
+    with pytest.raises(DataError, match="metadata.json"):
+        open_dataset(root)
+
+
 @pytest.mark.parametrize("kind", ["image", "pose", "object", "datapoint"])
 def test_split_never_leaks(shards, kind):
     split = make_split(shards, kind, 0.8, seed=3)

@@ -18,6 +18,7 @@ import numpy as np
 from datagen.schema import MANIFEST_NAME, SCHEMA_VERSION
 
 DEXNET_LABEL_THRESHOLD = 0.002  # REFERENCE.md: robust Ferrari-Canny epsilon > 0.002 is positive
+DEXNET_METADATA = "metadata.json"  # written by `datagen export`; its label_threshold wins
 SPLIT_ID_FIELDS = {"image": "image_id", "pose": "pose_id", "object": "object_id"}
 _READ_FIELDS = ("depth_ims", "grasp_depth", "label")
 _DEXNET_IDS = {"object_id": ("object_labels", "obj_labels"), "pose_id": ("pose_labels",),
@@ -201,6 +202,20 @@ def _npz(stem: Path) -> np.ndarray:
         raise DataError(f"{path}: not an np.savez_compressed file with key arr_0; re-export it.") from None
 
 
+def _dexnet_threshold(root: Path) -> float:
+    """The label threshold of a Dex-Net folder: metadata.json's label_threshold when a
+    `datagen export` wrote one (the dataset's own), else Dex-Net's 0.002."""
+    path = root / DEXNET_METADATA
+    if not path.is_file():
+        return DEXNET_LABEL_THRESHOLD
+    try:
+        value = json.loads(path.read_text()).get("label_threshold")
+        return DEXNET_LABEL_THRESHOLD if value is None else float(value)
+    except (json.JSONDecodeError, AttributeError, TypeError, ValueError):
+        raise DataError(f"{path}: not JSON with a numeric label_threshold; fix or delete it "
+                        "(without it the threshold is Dex-Net's 0.002).") from None
+
+
 def _open_dexnet(root: Path) -> Dataset:
     tensors = root / "tensors"
     if not (root / "config.json").is_file():
@@ -209,6 +224,7 @@ def _open_dexnet(root: Path) -> Dataset:
                      for p in tensors.glob("depth_ims_tf_table_*.npz"))
     if not numbers:
         raise DataError(f"{tensors}: no depth_ims_tf_table_NNNNN.npz files; the folder is empty.")
+    threshold = _dexnet_threshold(root)
     files, lengths, labels = [], [], []
     ids = {name: [] for name in _DEXNET_IDS}
     out_size = None
@@ -228,7 +244,7 @@ def _open_dexnet(root: Path) -> Dataset:
         if len(quality) != n or len(poses) != n or poses.ndim != 2 or poses.shape[1] < 3:
             raise DataError(f"{tensors}: file number {number} has fields of different lengths "
                             "or hand_poses without a z column; re-export it.")
-        labels.append((quality.reshape(-1) > DEXNET_LABEL_THRESHOLD).astype(np.uint8))
+        labels.append((quality.reshape(-1) > threshold).astype(np.uint8))
         for name, candidates in _DEXNET_IDS.items():
             found = [c for c in candidates if (tensors / f"{c}_{number}.npz").is_file()]
             if not found:
@@ -241,5 +257,5 @@ def _open_dexnet(root: Path) -> Dataset:
         files.append(tensors / f"depth_ims_tf_table_{number}")
         lengths.append(n)
     return Dataset(root, "dexnet", files, np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
-                   int(out_size), DEXNET_LABEL_THRESHOLD, np.concatenate(labels),
+                   int(out_size), threshold, np.concatenate(labels),
                    {k: np.concatenate(v) for k, v in ids.items()})
