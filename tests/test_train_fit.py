@@ -8,6 +8,10 @@ import pytest
 import torch
 
 from train.cli import main
+from train.data import open_dataset
+from train.fit import validate
+from train.loader import BlockShuffleStream
+from train.normalise import compute_normalisation
 from train_fixtures import make_rows, write_shards, one_torch_thread
 
 BASE = ["--arch", "gqcnn2", "--batch-size", "16", "--lr", "1e-3", "--workers", "0",
@@ -72,11 +76,37 @@ def test_run_folder_and_eval(data, tmp_path, capsys):
     assert report["auc"] == pytest.approx(metrics["best"]["auc"], abs=1e-6)
     assert report["tp"] + report["fp"] + report["tn"] + report["fn"] == report["n"] == 32
     assert len(report["reliability"]["count"]) == 15 and report["temperature"] > 0
+    # T is fitted on the rows it is scored on: labelled so, with a held-out estimate beside it
+    assert report["calibrated"]["fitted_on"].startswith("these same rows")
+    assert len(report["calibrated_held_out"]["temperatures"]) == 2
+    assert {"loss", "ece", "accuracy"} <= set(report["calibrated_held_out"])
     for name in ("calibration.png", "roc.png", "pr.png", "learning_curves.png", "eval.json"):
         assert (run / name).stat().st_size > 1000, name
     assert main(["eval", str(run), "--json", "--device", "cpu", "--data", str(data)]) == 0
     everything = json.loads(capsys.readouterr().out)  # every row of another dataset
     assert everything["n"] == 128 and everything["temperature"] == pytest.approx(report["temperature"])
+    assert "validation side" in everything["calibrated"]["fitted_on"]
+    assert "calibrated_held_out" not in everything
+    assert main(["eval", str(run), "--device", "cpu"]) == 0
+    text = capsys.readouterr().out
+    assert "raw (T = 1)" in text and "fitted on these same rows" in text and "held out" in text
+
+
+def test_validation_ranks_confident_predictions_by_margin(data):
+    class Confident(torch.nn.Module):
+        """Right on every row of the fixture (a robust grasp has the box at the crop centre),
+        with logit margins of 50 (robust) and 40 (not): probabilities that round to 1.0."""
+
+        def forward(self, image, z):
+            c = image.shape[-1] // 2
+            robust = (image[:, 0, c, c] - image[:, 0, 0, 0] < -0.5).float()
+            return torch.stack([torch.zeros_like(robust), 40.0 + 10.0 * robust], 1)
+
+    dataset = open_dataset(data)
+    rows = np.arange(len(dataset))
+    stream = BlockShuffleStream(dataset, rows, 32, shuffle=False)
+    result = validate(Confident(), stream, compute_normalisation(dataset, rows), torch.device("cpu"), 0)
+    assert result["auc"] == 1.0 and result["ap"] == 1.0  # float32 softmax made these 0.5 and 0.2
 
 
 def test_yaml_config_and_class_weight(data, tmp_path):

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from train.metrics import (average_precision, expected_calibration_error, fit_temperature,
-                           reliability, roc_auc, summarise)
+from train.evaluate import cross_fitted_calibration
+from train.metrics import (average_precision, expected_calibration_error, fit_temperature, margins,
+                           probabilities, reliability, roc_auc, summarise)
 
 
 def test_auc_and_ap_by_hand():
@@ -52,3 +53,26 @@ def test_summary_confusion_counts():
     s = summarise(labels, probs)
     assert (s["tp"], s["fn"], s["fp"], s["tn"]) == (1, 1, 1, 2)
     assert s["accuracy"] == pytest.approx(0.6) and s["predicted_positive_rate"] == pytest.approx(0.4)
+
+
+def test_confident_predictions_are_ranked_by_margin_not_rounded_probability():
+    labels = np.array([1, 0, 1, 0])
+    logits = np.array([[0.0, 50.0], [0.0, 45.0], [0.0, 60.0], [0.0, -3.0]])
+    probs = probabilities(logits)
+    assert (probs[:3] == 1.0).all()  # float64 rounds: as probabilities, three rows tie
+    assert roc_auc(labels, probs) == pytest.approx(0.75)  # the two ties count a half each
+    s = summarise(labels, probs, margins(logits))
+    assert s["auc"] == 1.0 and s["ap"] == 1.0 and s["accuracy"] == 0.75
+    np.testing.assert_allclose(probabilities(np.array([[0.0, 0.0], [1.0, -1.0]]), 2.0),
+                               [0.5, 1 / (1 + np.e)])
+
+
+def test_cross_fitted_temperature_is_scored_on_rows_it_was_not_fitted_on():
+    rng = np.random.default_rng(2)
+    margin = rng.normal(0, 2, 20_000)
+    labels = (rng.random(margin.shape) < 1 / (1 + np.exp(-margin))).astype(int)
+    logits = np.stack([np.zeros_like(margin), 3.0 * margin], 1)  # 3x overconfident
+    held_out = cross_fitted_calibration(labels, logits)
+    assert held_out["temperatures"] == pytest.approx([3.0, 3.0], rel=0.08)
+    raw_ece = expected_calibration_error(labels, probabilities(logits))
+    assert held_out["ece"] < 0.3 * raw_ece

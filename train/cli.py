@@ -85,8 +85,14 @@ def _eval(args: argparse.Namespace) -> int:
     print(f"  accuracy {report['accuracy']:.4f}  loss {report['loss']:.4f}  AUC {report['auc']:.4f}"
           f"  AP {report['ap']:.4f}  ECE {report['ece']:.4f}")
     print(f"  confusion: tp {report['tp']}  fp {report['fp']}  tn {report['tn']}  fn {report['fn']}")
-    print(f"  temperature {report['temperature']:.3f}: ECE {report['calibrated']['ece']:.4f}, "
-          f"loss {report['calibrated']['loss']:.4f}")
+    calibrated = report["calibrated"]
+    print(f"  raw (T = 1): ECE {report['ece']:.4f}, loss {report['loss']:.4f}")
+    print(f"  temperature {report['temperature']:.3f} fitted on {calibrated['fitted_on']}: "
+          f"ECE {calibrated['ece']:.4f}, loss {calibrated['loss']:.4f}")
+    if "calibrated_held_out" in report:
+        held_out = report["calibrated_held_out"]
+        print(f"  temperature held out (fitted on one half, scored on the other): "
+              f"ECE {held_out['ece']:.4f}, loss {held_out['loss']:.4f}")
     print(f"  plots: calibration.png roc.png pr.png learning_curves.png in {report['run']}")
     return 0
 

@@ -32,7 +32,7 @@ from train.augment import augment, normalise
 from train.config import TrainConfig
 from train.data import DataError, Dataset, open_dataset
 from train.loader import BlockShuffleStream, make_loader
-from train.metrics import summarise
+from train.metrics import margins, probabilities, summarise
 from train.models import build_model
 from train.normalise import compute_normalisation, load_normalisation, save_normalisation
 from train.split import load_split, make_split, save_split, split_rows
@@ -125,7 +125,7 @@ def predict(model: torch.nn.Module, stream: BlockShuffleStream, norm: dict, devi
 
 def validate(model, stream, norm, device, workers) -> dict:
     labels, logits = predict(model, stream, norm, device, workers)
-    return summarise(labels, torch.softmax(torch.from_numpy(logits), 1)[:, 1].numpy())
+    return summarise(labels, probabilities(logits), margins(logits))
 
 
 def _truncate_log(path: Path, step: int) -> None:

@@ -4,6 +4,9 @@ labels are (N,) {0, 1}; probs are (N,) predicted P(robust). ROC AUC and average 
 follow the usual definitions with tied scores grouped (AUC = Mann-Whitney U / (P N), AP = sum
 over thresholds of (recall step) x precision); ECE bins P(robust) into 15 equal-width bins and
 averages |observed positive rate - mean predicted probability| weighted by bin counts.
+A confident network's probabilities round to exactly 1.0 (float32 softmax past a logit margin of
+~17, float64 past ~37) and would tie; `summarise` therefore ranks AUC and AP by the logit
+margin when it is given as `scores`.
 """
 
 from __future__ import annotations
@@ -95,6 +98,17 @@ def log_loss(labels: np.ndarray, probs: np.ndarray) -> float:
     return float(-np.mean(labels * np.log(p) + (1 - labels) * np.log1p(-p)))
 
 
+def probabilities(logits: np.ndarray, temperature: float = 1.0) -> np.ndarray:
+    """P(robust) (N,) float64 of logits (N, 2): the sigmoid of (logit 1 - logit 0) / T."""
+    margin = (np.asarray(logits, dtype=np.float64) @ np.array([-1.0, 1.0])) / temperature
+    return 0.5 * (1.0 + np.tanh(0.5 * margin))  # the sigmoid, without exp overflow
+
+
+def margins(logits: np.ndarray) -> np.ndarray:
+    """The log-odds of robust (N,) float64, logit 1 - logit 0: the ranking score of AUC and AP."""
+    return np.asarray(logits, dtype=np.float64) @ np.array([-1.0, 1.0])
+
+
 def fit_temperature(labels: np.ndarray, logits: np.ndarray) -> float:
     """The temperature T > 0 minimising the NLL of softmax(logits / T); logits (N, 2)."""
     labels = np.asarray(labels).astype(np.int64)
@@ -108,17 +122,19 @@ def fit_temperature(labels: np.ndarray, logits: np.ndarray) -> float:
     return float(np.exp(minimize_scalar(nll, bounds=(-4.0, 4.0), method="bounded").x))
 
 
-def summarise(labels: np.ndarray, probs: np.ndarray) -> dict:
-    """accuracy (threshold 0.5), loss, auc, ap, ece and the confusion counts."""
+def summarise(labels: np.ndarray, probs: np.ndarray, scores: np.ndarray | None = None) -> dict:
+    """accuracy (threshold 0.5), loss, auc, ap, ece and the confusion counts. `scores` (N,), any
+    increasing function of probs (the logit margin), ranks AUC and AP in their place."""
     labels, probs = _check(labels, probs)
+    ranked = probs if scores is None else _check(labels, scores)[1]
     predicted = probs > 0.5
     tp = int(np.sum(predicted & (labels == 1)))
     fp = int(np.sum(predicted & (labels == 0)))
     fn = int(np.sum(~predicted & (labels == 1)))
     tn = len(labels) - tp - fp - fn
     return {"n": len(labels), "accuracy": (tp + tn) / max(len(labels), 1),
-            "loss": log_loss(labels, probs), "auc": roc_auc(labels, probs),
-            "ap": average_precision(labels, probs), "ece": expected_calibration_error(labels, probs),
+            "loss": log_loss(labels, probs), "auc": roc_auc(labels, ranked),
+            "ap": average_precision(labels, ranked), "ece": expected_calibration_error(labels, probs),
             "positive_rate": float(labels.mean()) if len(labels) else float("nan"),
             "predicted_positive_rate": (tp + fp) / max(len(labels), 1),
             "tp": tp, "fp": fp, "tn": tn, "fn": fn}
