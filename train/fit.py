@@ -3,8 +3,15 @@
 Read top to bottom: open the data, split it (or read the run's split.json), compute the
 normalisation on the training side, build the network, then step until `steps` (or `epochs`)
 with validation, checkpoints and a per-step CSV log. `resume=True` restores the step count,
-weights, optimizer, scheduler and augmentation RNG from last.pt and truncates the log to that
-step, so a killed run continues exactly as if it had not stopped.
+weights, optimizer and scheduler from last.pt and truncates the log to that step; augmentation
+draws are a function of (seed, rank, step), so a killed run continues exactly as if it had not
+stopped, on every rank.
+
+Under torchrun (DDP) each rank trains on its own share of every batch (the loader deals windows
+of blocks round-robin over ranks) and gradients are averaged; the logged loss and accuracy are
+the means over ranks. Rank 0 alone writes the run folder and validates. BatchNorm (improved) is
+synchronised across ranks on CUDA (SyncBatchNorm); torch has no CPU SyncBatchNorm, so on gloo
+CPU each rank normalises by its own batch.
 
 Class imbalance (Dex-Net data is ~20% positive): the output bias starts at the training prior's
 log-odds, so the first updates do not spend themselves pushing every logit towards "negative";
@@ -65,9 +72,10 @@ def _distributed(device_name: str) -> tuple[int, int, int]:
     return dist.get_rank(), dist.get_world_size(), local_rank
 
 
-def prepare_data(config: TrainConfig, run: Path, resume: bool, write: bool):
+def prepare_data(config: TrainConfig, run: Path, resume: bool, write: bool, world: int = 1):
     """(dataset, train_rows, val_rows, normalisation); writes split.json and normalisation.json
-    for a new run, reads them back for a resumed one."""
+    for a new run, reads them back for a resumed one. Under DDP (world > 1) rank 0 alone
+    streams the training side for the normalisation and sends it to the other ranks."""
     dataset = open_dataset(config.data)
     if resume:
         split = load_split(run)
@@ -86,11 +94,56 @@ def prepare_data(config: TrainConfig, run: Path, resume: bool, write: bool):
     if len(train_rows) < config.batch_size:
         raise DataError(f"{where}: {len(train_rows)} training rows, fewer than --batch-size "
                         f"{config.batch_size}; lower --batch-size or use more data.")
-    norm = load_normalisation(run) if resume else compute_normalisation(dataset, train_rows)
+    if resume:
+        norm = load_normalisation(run)
+    elif world > 1:
+        import torch.distributed as dist
+
+        box = [compute_normalisation(dataset, train_rows) if write else None]
+        dist.broadcast_object_list(box, src=0)
+        norm = box[0]
+    else:
+        norm = compute_normalisation(dataset, train_rows)
     if write and not resume:
         save_split(split, run)
         save_normalisation(norm, run)
     return dataset, train_rows, val_rows, norm
+
+
+def init_model(config: TrainConfig, out_size: int, positive_rate: float,
+               device: torch.device) -> torch.nn.Module:
+    """The network of `config.arch`, seeded by config.seed, its output bias at the training
+    prior's log-odds (see the module docstring), on `device` in channels_last."""
+    torch.manual_seed(config.seed)
+    model = build_model(config.arch, out_size, config.gqcnn2_second_pool)
+    with torch.no_grad():
+        model.head.bias.copy_(torch.tensor([0.0, math.log(positive_rate / (1 - positive_rate))]))
+    return model.to(device, memory_format=torch.channels_last)  # faster convolutions, CPU and GPU
+
+
+def make_optimizer(config: TrainConfig, model: torch.nn.Module):
+    """(optimizer, scheduler): Adam or SGD with L2 weight decay added to the gradient, and the
+    lr multiplied by lr_decay every lr_decay_steps optimizer steps."""
+    if config.optimizer == "adam":
+        optimizer = torch.optim.Adam(model.parameters(), lr=config.resolved_lr(),
+                                     weight_decay=config.weight_decay)
+    else:
+        optimizer = torch.optim.SGD(model.parameters(), lr=config.resolved_lr(),
+                                    momentum=config.momentum, weight_decay=config.weight_decay)
+    return optimizer, torch.optim.lr_scheduler.StepLR(optimizer, config.lr_decay_steps, config.lr_decay)
+
+
+def augmentation_rng(seed: int, rank: int, step: int) -> np.random.Generator:
+    """The augmentation draws of optimizer step `step` (0-based) on `rank`: a function of these
+    three alone, so a resumed run draws what an uninterrupted one would, on every rank, with no
+    state to checkpoint."""
+    return np.random.default_rng([seed, rank, 1, step])
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def _save(path: Path, state: dict) -> None:
@@ -157,8 +210,8 @@ def fit(config: TrainConfig, resume: bool = False) -> dict:
     config = dataclasses.replace(config, lr=config.resolved_lr())
     if is_main:
         run.mkdir(parents=True, exist_ok=True)
-        (run / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
-    dataset, train_rows, val_rows, norm = prepare_data(config, run, resume, is_main)
+        _write_atomic(run / "config.json", json.dumps(config.to_dict(), indent=2))
+    dataset, train_rows, val_rows, norm = prepare_data(config, run, resume, is_main, world)
     if checkpoint is not None and checkpoint["out_size"] != dataset.out_size:
         raise DataError(f"--data {dataset.root}: {dataset.out_size} px crops but the run was "
                         f"trained on {checkpoint['out_size']} px; resume with the run's dataset.")
@@ -169,31 +222,26 @@ def fit(config: TrainConfig, resume: bool = False) -> dict:
     val_stream = BlockShuffleStream(dataset, val_rows, config.batch_size, shuffle=False,
                                     block_rows=config.block_rows, window_batches=config.window_batches)
     steps_per_epoch = len(train_stream)
+    if steps_per_epoch == 0:
+        raise DataError(f"--data {dataset.root}: {len(train_rows)} training rows make no batch of "
+                        f"{config.batch_size} on each of {world} processes; lower --batch-size "
+                        "or use more data.")
     total_steps = config.steps or config.epochs * steps_per_epoch
     eval_every = config.eval_every or steps_per_epoch
 
-    torch.manual_seed(config.seed)
-    model = build_model(config.arch, dataset.out_size, config.gqcnn2_second_pool)
-    positive_rate = float(dataset.labels[train_rows].mean())
-    with torch.no_grad():  # start at the training prior (see the module docstring)
-        model.head.bias.copy_(torch.tensor([0.0, math.log(positive_rate / (1 - positive_rate))]))
-    model = model.to(device, memory_format=torch.channels_last)  # faster convolutions, CPU and GPU
+    model = init_model(config, dataset.out_size, float(dataset.labels[train_rows].mean()), device)
     net = model
     if world > 1:
         from torch.nn.parallel import DistributedDataParallel
 
+        if device.type == "cuda":  # batch statistics over all ranks' batches (no CPU kernel)
+            model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
         net = DistributedDataParallel(model, device_ids=[local_rank] if device.type == "cuda" else None)
-    if config.optimizer == "adam":
-        optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    else:
-        optimizer = torch.optim.SGD(model.parameters(), lr=config.lr, momentum=config.momentum,
-                                    weight_decay=config.weight_decay)
-    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, config.lr_decay_steps, config.lr_decay)
+    optimizer, scheduler = make_optimizer(config, model)
     class_weight = None
     if config.class_weight == "balanced":
         counts = np.bincount(dataset.labels[train_rows], minlength=2)
         class_weight = torch.tensor(len(train_rows) / (2.0 * counts), dtype=torch.float32, device=device)
-    aug_rng = np.random.default_rng([config.seed, rank, 1])
     augs = config.aug_set()
 
     step, best = 0, {"accuracy": -1.0}
@@ -201,18 +249,14 @@ def fit(config: TrainConfig, resume: bool = False) -> dict:
         model.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         scheduler.load_state_dict(checkpoint["scheduler"])
-        if rank == 0:
-            aug_rng.bit_generator.state = checkpoint["aug_rng"]
-        else:  # only rank 0's stream is saved; the others restart theirs from the step
-            aug_rng = np.random.default_rng([config.seed, rank, 1, checkpoint["step"]])
         step, best = checkpoint["step"], checkpoint["best"]
         if is_main:
             _truncate_log(run / "log.csv", step)
 
     def state() -> dict:
         return {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(), "aug_rng": aug_rng.bit_generator.state,
-                "step": step, "best": best, "arch": config.arch, "out_size": dataset.out_size,
+                "scheduler": scheduler.state_dict(), "world": world, "step": step, "best": best,
+                "arch": config.arch, "out_size": dataset.out_size,
                 "gqcnn2_second_pool": config.gqcnn2_second_pool, "config": config.to_dict()}
 
     log_path = run / "log.csv"
@@ -235,8 +279,9 @@ def fit(config: TrainConfig, resume: bool = False) -> dict:
                 z = z.to(device, non_blocking=True)
                 label = label.to(device, non_blocking=True)
                 if augs:
-                    depth, z = augment(depth, z, augs, aug_rng, config.gamma_shape, config.gp_prob,
-                                       config.gp_grid, config.gp_sigma)
+                    depth, z = augment(depth, z, augs, augmentation_rng(config.seed, rank, step),
+                                       config.gamma_shape, config.gp_prob, config.gp_grid,
+                                       config.gp_sigma)
                 image, zn = normalise(depth, z, norm)
                 logits = net(image, zn)
                 loss = F.cross_entropy(logits, label, weight=class_weight)
@@ -248,8 +293,13 @@ def fit(config: TrainConfig, resume: bool = False) -> dict:
                 now = time.perf_counter()
                 rate = len(label) * world / max(now - tick, 1e-9)
                 tick = now
-                loss_value = loss.item()
-                accuracy = float((logits.argmax(1) == label).float().mean())
+                measured = torch.stack([loss.detach(), (logits.argmax(1) == label).float().mean()])
+                if world > 1:  # log the whole step, not rank 0's share (equal shares: the mean)
+                    import torch.distributed as dist
+
+                    dist.all_reduce(measured)
+                    measured /= world
+                loss_value, accuracy = (float(v) for v in measured.cpu())
                 if is_main:
                     log.writerow({"step": step, "epoch": epoch, "phase": "train", "loss": loss_value,
                                   "accuracy": accuracy, "lr": scheduler.get_last_lr()[0],
@@ -283,6 +333,7 @@ def fit(config: TrainConfig, resume: bool = False) -> dict:
         import torch.distributed as dist
 
         dist.barrier()
+        dist.destroy_process_group()
     if final is None:  # resumed a run that had already finished
         final = validate(model, val_stream, norm, device, config.workers) if is_main else {}
         if is_main:
