@@ -27,3 +27,8 @@ run improved-none-datapoint --arch improved --aug none --split datapoint
 run improved-all-datapoint  --arch improved --aug all  --split datapoint
 run gqcnn2-none-datapoint   --arch gqcnn2   --aug none --split datapoint
 run improved-all-object     --arch improved --aug all  --split object
+python scripts/results_table.py runs/results
+mkdir -p docs/results
+for name in improved-none-datapoint improved-all-datapoint; do
+  cp "runs/results/$name/calibration.png" "docs/results/$name-calibration.png"
+done
