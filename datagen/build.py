@@ -82,6 +82,14 @@ def object_datapoints(path: str | Path, config: BuildConfig):
     t = time.perf_counter()
     transforms, _ = stable_poses(obj.mesh, config.poses.min_prob)
     times.poses = time.perf_counter() - t
+    if len(transforms) == 0:
+        summary["reason"] = (
+            f"no stable pose has probability >= poses.min_prob ({config.poses.min_prob}): a "
+            "round object spreads its rest probability over many small facets; lower "
+            "poses.min_prob in the config to keep it"
+        )
+        summary["seconds"] = time.perf_counter() - start
+        return summary, None, times
 
     t = time.perf_counter()
     caster = MeshRaycaster.from_trimesh(obj.mesh)
@@ -435,7 +443,7 @@ def format_summary(manifest: dict, seconds: float | None = None) -> str:
         lines.append(f"{o['name'][:22]:<22} {o['status']:<8} {o['poses']:>5} {o['grasps']:>6} "
                      f"{o['datapoints']:>10} {rate:>8}  {o['reason'] or ''}")
     t = manifest["totals"]
-    rate = "" if t["positive_rate"] is None else f"{100 * t['positive_rate']:.1f}%"
+    rate = "no" if t["positive_rate"] is None else f"{100 * t['positive_rate']:.1f}%"
     lines.append(f"{t['objects']} objects with data, {t['objects_skipped']} skipped; "
                  f"{t['datapoints']} datapoints ({rate} positive) in {t['shards']} shards"
                  + (f"; {seconds:.1f} s, {t['datapoints'] / seconds:.0f} datapoints/s"
