@@ -8,5 +8,5 @@ export PATH="$PWD/.venv/bin:$PATH"
 datagen build --meshes meshes --out data/demo --max-objects 6 --images-per-pose 10
 datagen stats data/demo
 datagen show data/demo --out data/demo/montage.png
-train fit --data data/demo --split object --arch improved --aug all --steps 150 --batch-size 64 --out runs/demo
+train fit --data data/demo --split image --arch improved --aug all --steps 200 --batch-size 64 --out runs/demo
 train eval runs/demo
