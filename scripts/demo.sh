@@ -8,5 +8,9 @@ export PATH="$PWD/.venv/bin:$PATH"
 datagen build --meshes meshes --out data/demo --max-objects 6 --images-per-pose 10
 datagen stats data/demo
 datagen show data/demo --out data/demo/montage.png
-train fit --data data/demo --split image --arch improved --aug all --steps 200 --batch-size 64 --out runs/demo
+if [ -f runs/demo/last.pt ]; then
+  train fit --out runs/demo --resume   # a finished run stays as it is
+else
+  train fit --data data/demo --split image --arch improved --aug all --steps 200 --batch-size 64 --out runs/demo
+fi
 train eval runs/demo
