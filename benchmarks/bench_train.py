@@ -26,7 +26,7 @@ from train.augment import augment, normalise
 from train.config import AUGMENTATIONS
 from train.data import open_dataset
 from train.loader import BlockShuffleStream, make_loader
-from train.models import build_model, describe
+from train.models import ChannelLRN, build_model, describe
 
 
 def best_of(trials: int, measure):
@@ -116,6 +116,17 @@ def loader_rate(root: Path, workers: int, batch: int = 128) -> float:
     return count / (time.perf_counter() - start)
 
 
+def lrn_seconds(module: torch.nn.Module, reps: int = 20) -> float:
+    """Seconds per forward + backward of an LRN on GQ-CNN 2.0's conv1_2 output at batch 128."""
+    x = torch.randn(128, 64, 16, 16, requires_grad=True)
+    for _ in range(3):
+        module(x).sum().backward()
+    start = time.perf_counter()
+    for _ in range(reps):
+        module(x).sum().backward()
+    return (time.perf_counter() - start) / reps
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=6, help="timed training steps per model")
@@ -138,6 +149,10 @@ def main() -> None:
                   f"  {used / 1e9:7.1f} GFLOP/s = {100 * used / peak:5.1f}% of matmul")
             if device.type == "cpu":
                 slowest = min(slowest, rate)
+    torch_lrn = best_of(args.trials, lambda: 1 / lrn_seconds(torch.nn.LocalResponseNorm(5, 1e-4, 0.75, 1.0)))
+    ours = best_of(args.trials, lambda: 1 / lrn_seconds(ChannelLRN(64)))
+    print(f"LRN forward+backward (128x64x16x16): torch LocalResponseNorm {1e3 / torch_lrn:.1f} ms, "
+          f"ChannelLRN {1e3 / ours:.1f} ms ({ours / torch_lrn:.1f}x faster)")
     with tempfile.TemporaryDirectory() as tmp:
         root = write_dataset(Path(tmp) / "data", args.rows)
         loader_rate(root, args.workers)  # warm the page cache: steady-state reads

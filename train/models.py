@@ -18,8 +18,8 @@ class ChannelLRN(nn.Module):
     `size` neighbouring channels, zero padded)^beta.
 
     The channel window sum is a 1x1 convolution with a fixed banded matrix, which runs as one
-    matrix product; on CPU this is about 3x faster than torch's pooling-based version, where LRN
-    took some 40% of a GQ-CNN 2.0 training step.
+    matrix product; on CPU this is 2.7x to 2.9x faster than torch's pooling-based version
+    (benchmarks/bench_train.py), where LRN took some 40% of a GQ-CNN 2.0 training step.
     """
 
     def __init__(self, channels: int, size: int = 5, alpha: float = 1e-4, beta: float = 0.75,
