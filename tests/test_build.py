@@ -26,15 +26,6 @@ SMALL = {"render": {"images_per_pose": 3}, "grasps": {"target_num_grasps": 25},
 
 
 @pytest.fixture(scope="module")
-def meshes(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("meshes")
-    for name in ("bread.stl", "jenga.obj", "duck.obj"):
-        shutil.copy(REPO / "meshes" / name, folder / name)
-    (folder / "broken.obj").write_text("this is not a mesh\n")
-    return folder
-
-
-@pytest.fixture(scope="module")
 def reference(meshes, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ref") / "data"
     build_dataset(meshes, out, from_dict(SMALL), workers=1, progress=False)

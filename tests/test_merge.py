@@ -23,15 +23,6 @@ PARTS = 3
 
 
 @pytest.fixture(scope="module")
-def meshes(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("meshes")
-    for name in ("bread.stl", "jenga.obj", "duck.obj"):
-        shutil.copy(REPO / "meshes" / name, folder / name)
-    (folder / "broken.obj").write_text("this is not a mesh\n")  # part 1/3: skipped, no rows
-    return folder
-
-
-@pytest.fixture(scope="module")
 def single(meshes, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("single") / "data"
     build_dataset(meshes, out, from_dict(SMALL), workers=1, progress=False)

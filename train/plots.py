@@ -8,6 +8,15 @@ from pathlib import Path
 import numpy as np
 
 
+
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
 def write_plots(run: Path, labels: np.ndarray, probs: np.ndarray, calibrated: np.ndarray,
                 temperature: float) -> list[Path]:
     """calibration.png, roc.png, pr.png and learning_curves.png in `run`; returns their paths."""
@@ -35,10 +44,7 @@ def write_plots(run: Path, labels: np.ndarray, probs: np.ndarray, calibrated: np
     bottom.set_yscale("log")
     bottom.set_ylabel("predictions")
     bottom.set_xlabel("predicted P(robust)")
-    fig.tight_layout()
-    paths.append(run / "calibration.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(fig, run / "calibration.png"))
 
     fpr, tpr, _ = roc_curve(labels, probs)
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
@@ -47,10 +53,7 @@ def write_plots(run: Path, labels: np.ndarray, probs: np.ndarray, calibrated: np
     ax.set_xlabel("false positive rate")
     ax.set_ylabel("true positive rate")
     ax.legend(loc="lower right")
-    fig.tight_layout()
-    paths.append(run / "roc.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(fig, run / "roc.png"))
 
     precision, recall, _ = precision_recall_curve(labels, probs)
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
@@ -58,10 +61,7 @@ def write_plots(run: Path, labels: np.ndarray, probs: np.ndarray, calibrated: np
     ax.set_xlabel("recall")
     ax.set_ylabel("precision")
     ax.set_ylim(0, 1.02)
-    fig.tight_layout()
-    paths.append(run / "pr.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(fig, run / "pr.png"))
 
     with open(run / "log.csv", newline="") as handle:
         rows = list(csv.DictReader(handle))
@@ -79,8 +79,5 @@ def write_plots(run: Path, labels: np.ndarray, probs: np.ndarray, calibrated: np
     for ax in (loss_ax, acc_ax):
         ax.set_xlabel("step")
         ax.legend()
-    fig.tight_layout()
-    paths.append(run / "learning_curves.png")
-    fig.savefig(paths[-1], dpi=100)
-    plt.close(fig)
+    paths.append(_save(fig, run / "learning_curves.png"))
     return paths
