@@ -17,9 +17,11 @@ import json
 import os
 import platform
 import shutil
+import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
@@ -30,10 +32,11 @@ from . import __version__
 from .atomic import atomic_write
 from .config import BuildConfig, validate
 from .ingest import MeshRejected, list_meshes, object_id_for, prepare_mesh
-from .manifest import Manifest, ObjectSummary, ShardEntry
+from .manifest import Manifest, ObjectSummary, ShardEntry, mesh_name
 from .schema import FIELDS, MANIFEST_NAME, SCHEMA_VERSION, SHARD_DIR
 from .seeding import derive_id, stage_rng
-from .shards import ShardWriter
+from .shards import ShardWriter, write_shard
+from .verify import shard_damage
 
 STAGING = ".staging"
 RENDER_BATCH = 10  # images rendered per batched ray cast (memory: 10 x H x W float32)
@@ -45,6 +48,16 @@ class BuildError(RuntimeError):
 
 class ObjectSkipped(Exception):
     """The mesh was read but yields no datapoints; str says why (the summary's reason)."""
+
+
+@dataclass
+class BuildRun:
+    """What one call of `build_dataset` did, filled in when one is passed to it."""
+
+    objects_built: int = 0  # objects taken past the cursor (computed, or read back from staging)
+    datapoints_written: int = 0  # rows added to the dataset (not counting repaired shards)
+    shards_repaired: list[str] = field(default_factory=list)  # rewritten from rebuilt objects
+    check_seconds: float = 0.0  # size and sha256 of the shards already written
 
 
 @contextmanager
@@ -213,6 +226,7 @@ def _read_staged(path: Path) -> tuple[ObjectSummary, dict[str, np.ndarray] | Non
     with h5py.File(path, "r") as f:
         summary = ObjectSummary.from_dict(json.loads(f.attrs["summary"]))
         rows = {name: f[name][()] for name in FIELDS} if "label" in f else None
+    summary.file = mesh_name(summary.file)  # relative to --meshes, as the manifest records it
     return summary, rows
 
 
@@ -232,7 +246,7 @@ def _new_manifest(config: BuildConfig, meshes: list[Path],
         schema_version=SCHEMA_VERSION, graspforge_version=__version__, versions=_versions(),
         config=config.to_dict(), config_hash=config.content_hash(), seed=config.seed,
         label_threshold=config.quality.label_threshold, out_size=config.crops.out_size,
-        meshes=[str(p) for p in meshes], part=part,
+        meshes=[mesh_name(p) for p in meshes], part=part,
     )
 
 
@@ -253,7 +267,7 @@ def _open_output(out: Path, config: BuildConfig, meshes: list[Path],
                 f"--out {out} holds a dataset built with another config or seed; "
                 "use a new --out folder, or the same arguments to resume it."
             )
-        if manifest.meshes != [str(p) for p in meshes]:
+        if manifest.mesh_names() != [mesh_name(p) for p in meshes]:
             raise BuildError(
                 f"--out {out} was built from another set of meshes; use a new --out folder, "
                 "or the same --meshes and --max-objects to resume it."
@@ -264,6 +278,10 @@ def _open_output(out: Path, config: BuildConfig, meshes: list[Path],
                 f"{_part_text(part)}; use a new --out folder for each part, or the same --part "
                 "to resume it."
             )
+        # Manifests before relative mesh paths held them as given: record them relative now.
+        manifest.meshes = manifest.mesh_names()
+        for summary in manifest.objects:
+            summary.file = mesh_name(summary.file)
         # Anything beyond the recorded shards is from the interrupted run: drop it.
         listed = {entry.file for entry in manifest.shards}
         for path in (out / SHARD_DIR).glob("*"):
@@ -278,6 +296,100 @@ def _open_output(out: Path, config: BuildConfig, meshes: list[Path],
     manifest = _new_manifest(config, meshes, part)
     manifest.write(out)
     return manifest
+
+
+def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: BuildConfig,
+                   workers: int, progress: bool, run: BuildRun) -> None:
+    """Rewrite every shard the manifest lists that is missing or not the file it records.
+
+    The shards are the objects' rows in mesh order cut every rows_per_shard rows, so shard k holds
+    a known row range, and the objects whose rows overlap it are known from their datapoints
+    (and, in an unfinished build, the cursor's rows of the next object). Those objects run
+    through the pipeline again (deterministic: the same rows), the shard is written under a new
+    name and replaces the damaged one only if its sha256 is the manifest's.
+    """
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    damaged = {}
+    for k, entry in enumerate(tqdm(manifest.shards, desc="check shards", unit="shard",
+                                   disable=not progress or not manifest.shards,
+                                   dynamic_ncols=True, leave=False)):
+        reason = shard_damage(out, entry)
+        if reason is not None:
+            damaged[k] = reason
+    run.check_seconds = time.perf_counter() - start
+    if not damaged:
+        return
+
+    counts = [o.datapoints for o in manifest.objects]
+    if manifest.cursor[1]:
+        counts.append(manifest.cursor[1])  # the first rows of the next object are in shards too
+    object_start = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
+    shard_start = np.concatenate([[0], np.cumsum([e.rows for e in manifest.shards],
+                                                  dtype=np.int64)])
+    if object_start[-1] != shard_start[-1]:
+        raise BuildError(f"--out {out}: its manifest lists {shard_start[-1]} rows in shards but "
+                         f"{object_start[-1]} in objects, so damaged shards cannot be rebuilt; "
+                         "build into a new --out folder.")
+    holders = {k: [i for i, n in enumerate(counts) if n and object_start[i] < shard_start[k + 1]
+                   and object_start[i + 1] > shard_start[k]] for k in damaged}
+    indices = sorted(set().union(*holders.values()))
+    for i in indices:
+        recorded = manifest.objects[i].object_id if i < len(manifest.objects) else None
+        if recorded is not None and object_id_for(meshes[i], config.ingest) != recorded:
+            raise BuildError(f"--meshes: {meshes[i].name} is not the file the dataset in {out} "
+                             "was built from (its content changed), so its shards cannot be "
+                             "rebuilt; restore the file or build into a new --out folder.")
+    staged = {i: _staging_file(out, i, object_id_for(meshes[i], config.ingest)) for i in indices}
+    say = (lambda text: tqdm.write(text, file=sys.stderr)) if progress else (lambda text: None)
+    for k, reason in damaged.items():
+        names = ", ".join(meshes[i].name for i in holders[k])
+        say(f"{manifest.shards[k].file}: {reason}; rebuilding it from {names}")
+
+    todo = [i for i in indices if not staged[i].exists()]
+    bar = tqdm(total=len(todo), desc="repair", unit="obj", disable=not progress,
+               dynamic_ncols=True)
+    try:
+        if workers > 1 and len(todo) > 1:
+            with ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
+                futures = [pool.submit(_stage_object, str(meshes[i]), config, str(staged[i]))
+                           for i in todo]
+                for future in as_completed(futures):
+                    future.result()
+                    bar.update(1)
+        else:
+            for i in todo:
+                _stage_object(str(meshes[i]), config, str(staged[i]))
+                bar.update(1)
+    finally:
+        bar.close()
+
+    rows_of = {i: _read_staged(staged[i])[1] for i in indices}
+    for k in sorted(damaged):
+        entry = manifest.shards[k]
+        pieces = []
+        for i in holders[k]:
+            lo = max(shard_start[k], object_start[i]) - object_start[i]
+            hi = min(shard_start[k + 1], object_start[i + 1]) - object_start[i]
+            pieces.append({name: arr[lo:hi] for name, arr in rows_of[i].items()})
+        block = {name: np.concatenate([p[name] for p in pieces]) for name in FIELDS}
+        target = out / entry.file
+        rebuilt = target.with_name(target.name + ".rebuilt")
+        sha = write_shard(rebuilt, block, config.crops.out_size, config.quality.label_threshold,
+                          config.shards.compression)
+        if sha != entry.sha256:
+            rebuilt.unlink()
+            raise BuildError(f"--out {out}: {entry.file} rebuilt with other bytes than the "
+                             "manifest records (this machine's package versions differ from "
+                             "the manifest's `versions`?); the damaged file is left as it was: "
+                             "build into a new --out folder.")
+        os.replace(rebuilt, target)
+        run.shards_repaired.append(entry.file)
+        say(f"{entry.file}: rebuilt, sha256 matches the manifest")
+    for i in indices:
+        if i < manifest.cursor[0]:  # wholly in shards: the build does not read it again
+            staged[i].unlink(missing_ok=True)
 
 
 def check_part(part: tuple[int, int] | None, num_meshes: int | None = None) -> None:
@@ -295,8 +407,12 @@ def check_part(part: tuple[int, int] | None, num_meshes: int | None = None) -> N
 
 def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
                   workers: int | None = None, progress: bool = True,
-                  part: tuple[int, int] | None = None) -> dict:
+                  part: tuple[int, int] | None = None, run: BuildRun | None = None) -> dict:
     """Build (or resume) the dataset in `out` from the meshes in `meshes_dir`; returns the manifest.
+
+    A resumed build first checks the size and sha256 of every shard the manifest lists and
+    rebuilds those that are missing or damaged from their objects, byte-identical (see
+    `_repair_shards`). run : a BuildRun to fill in with what this call did, or None.
 
     part : (I, N) or None. With a part, only the meshes whose index in the (sorted,
     max_objects-limited) list is I modulo N are built; the manifest keeps the whole list in
@@ -319,6 +435,8 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
     staging_dir.mkdir(exist_ok=True)
     for stale in staging_dir.glob("*.tmp"):
         stale.unlink()
+    run = run if run is not None else BuildRun()
+    _repair_shards(out, manifest, meshes, config, workers or os.cpu_count() or 1, progress, run)
 
     first, skip_rows = manifest.cursor
     # Objects before the cursor's are in the shards already; their summaries are in the manifest.
@@ -395,11 +513,14 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
     manifest.complete = True
     manifest.write(out)
     shutil.rmtree(staging_dir, ignore_errors=True)
+    run.objects_built, run.datapoints_written = len(meshes) - first, produced
     return manifest.to_dict()
 
 
-def format_summary(manifest: dict, seconds: float | None = None) -> str:
-    """The end-of-build table: one line per object, then the totals."""
+def format_summary(manifest: dict, seconds: float | None = None,
+                   datapoints: int | None = None) -> str:
+    """The end-of-build table: one line per object, then the totals; the rate counts
+    `datapoints` (those written by this run) if given, else every datapoint."""
     lines = [f"{'object':<22} {'status':<8} {'poses':>5} {'grasps':>6} {'datapoints':>10} "
              f"{'positive':>8}  reason"]
     for o in manifest["objects"]:
@@ -410,6 +531,7 @@ def format_summary(manifest: dict, seconds: float | None = None) -> str:
     rate = "no" if t["positive_rate"] is None else f"{100 * t['positive_rate']:.1f}%"
     lines.append(f"{t['objects']} objects with data, {t['objects_skipped']} skipped; "
                  f"{t['datapoints']} datapoints ({rate} positive) in {t['shards']} shards"
-                 + (f"; {seconds:.1f} s, {t['datapoints'] / seconds:.0f} datapoints/s"
-                    if seconds else ""))
+                 + (f"; {seconds:.1f} s, "
+                    f"{(t['datapoints'] if datapoints is None else datapoints) / seconds:.0f} "
+                    "datapoints/s" if seconds else ""))
     return "\n".join(lines)

@@ -1,4 +1,4 @@
-"""The `datagen` command: build, merge, stats, show, export (docs/cli.md)."""
+"""The `datagen` command: build, merge, stats, verify, show, export (docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -42,6 +42,11 @@ def _parser() -> argparse.ArgumentParser:
     stats = sub.add_parser("stats", help="counts, label balance, per-object summary")
     stats.add_argument("dataset")
     stats.add_argument("--json", action="store_true", help="print JSON instead of a table")
+
+    verify = sub.add_parser("verify", help="check every shard against the manifest and schema")
+    verify.add_argument("dataset")
+    verify.add_argument("--json", action="store_true", help="print a JSON report instead of lines")
+    verify.add_argument("--quiet", action="store_true", help="no progress bar")
 
     show = sub.add_parser("show", help="montage of crops with label, robust quality and z")
     show.add_argument("dataset")
@@ -98,7 +103,7 @@ def _parse_part(text: str | None) -> tuple[int, int] | None:
 
 
 def _build(args) -> int:
-    from .build import build_dataset, check_part, format_summary
+    from .build import BuildRun, build_dataset, check_part, format_summary
     from .config import load_config
 
     _check_positive("--workers", args.workers)
@@ -106,21 +111,39 @@ def _build(args) -> int:
     check_part(part)
     config = load_config(args.config, _overrides(args))
     start = time.perf_counter()
+    run = BuildRun()
     try:
         manifest = build_dataset(args.meshes, args.out, config, workers=args.workers,
-                                 progress=not args.quiet, part=part)
+                                 progress=not args.quiet, part=part, run=run)
     except KeyboardInterrupt:
         print(f"\ninterrupted: the shards written so far are kept in {args.out}; run the same "
               "command again to resume.", file=sys.stderr)
         return 130
     if not args.quiet:
-        print(format_summary(manifest, time.perf_counter() - start))
+        seconds = time.perf_counter() - start
+        print(format_summary(manifest, seconds if run.objects_built else None,
+                             run.datapoints_written))
+        note = _resume_note(args.out, manifest, run)
+        if note:
+            print(note)
     if manifest["totals"]["datapoints"] == 0:
         where = f"--part {args.part} of {args.meshes}" if part else str(args.meshes)
         print(f"no object in {where} produced datapoints; see the reasons above.",
               file=sys.stderr)
         return 1
     return 0
+
+
+def _resume_note(out: str, manifest: dict, run) -> str | None:
+    """What a resumed build did besides building objects, or None."""
+    checked = (f"its {len(manifest['shards'])} shards match the manifest (size and sha256 "
+               f"checked in {run.check_seconds:.1f} s)")
+    if run.shards_repaired:
+        return (f"rebuilt {len(run.shards_repaired)} damaged or missing shards "
+                f"({', '.join(run.shards_repaired)}) byte-identical to the manifest's")
+    if not run.objects_built:
+        return f"nothing left to do: {out} is complete and {checked}"
+    return None
 
 
 def _merge(args) -> int:
@@ -141,6 +164,14 @@ def _stats(args) -> int:
     stats = dataset_stats(args.dataset)
     print(json.dumps(stats, indent=2) if args.json else format_stats(stats))
     return 0
+
+
+def _verify(args) -> int:
+    from .verify import format_report, verify_dataset
+
+    report = verify_dataset(args.dataset, progress=not (args.json or args.quiet))
+    print(json.dumps(report.to_dict(), indent=2) if args.json else format_report(report))
+    return 0 if report.ok else 1
 
 
 def _show(args) -> int:
@@ -177,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = _parser().parse_args(argv)
     handlers = {"build": _build, "merge": _merge, "stats": _stats, "show": _show,
-                "export": _export, "gripper": _gripper}
+                "export": _export, "gripper": _gripper, "verify": _verify}
     try:
         return handlers[args.command](args)
     except (BuildError, ConfigError, DatasetError) as exc:

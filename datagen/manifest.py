@@ -23,11 +23,18 @@ class DatasetError(ValueError):
 
 @dataclass
 class ShardEntry:
-    """One shard file: its path relative to the dataset folder, row count and content hash."""
+    """One shard file: its path relative to the dataset folder, row count, content hash and size."""
 
     file: str  # "shards/shard-NNNNN.h5"
     rows: int
     sha256: str
+    bytes: int | None = None  # file size; None in manifests written before it was recorded
+
+    def to_dict(self) -> dict:
+        record = asdict(self)
+        if self.bytes is None:  # an older manifest keeps its keys
+            del record["bytes"]
+        return record
 
 
 @dataclass
@@ -67,13 +74,19 @@ class Manifest:
     seed: int
     label_threshold: float
     out_size: int
-    meshes: list[str]  # every mesh file of the build (of all parts), in build order
+    # every mesh file of the build (of all parts), in build order, relative to --meshes (older
+    # manifests hold the paths as given; compare with mesh_names())
+    meshes: list[str]
     complete: bool = False
     cursor: tuple[int, int] = (0, 0)  # (next object, rows of it already in shards)
     objects: list[ObjectSummary] = field(default_factory=list)
     shards: list[ShardEntry] = field(default_factory=list)
     totals: dict = field(default_factory=dict)
     part: tuple[int, int] | None = None  # (I, N) of `build --part I/N`; written only when set
+
+    def mesh_names(self) -> list[str]:
+        """`meshes` relative to the --meshes folder, also for manifests that hold full paths."""
+        return [mesh_name(p) for p in self.meshes]
 
     def update_totals(self) -> None:
         """Set `totals` from the objects and shards."""
@@ -95,7 +108,7 @@ class Manifest:
         record = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "part"}
         record["cursor"] = {"object": self.cursor[0], "row": self.cursor[1]}
         record["objects"] = [o.to_dict() for o in self.objects]
-        record["shards"] = [asdict(s) for s in self.shards]
+        record["shards"] = [s.to_dict() for s in self.shards]
         if self.part is not None:  # only part builds carry the key
             record["part"] = list(self.part)
         return record
@@ -130,6 +143,13 @@ class Manifest:
     def write(self, folder: str | Path) -> None:
         """Replace `folder`/manifest.json atomically."""
         write_json_atomic(Path(folder) / MANIFEST_NAME, self.to_dict())
+
+
+def mesh_name(path: str | Path) -> str:
+    """How the manifest records a mesh file: relative to the --meshes folder, which holds the
+    meshes directly (datagen.ingest.list_meshes), so the name; a dataset can move, and so can its
+    meshes."""
+    return Path(path).name
 
 
 def read_manifest(folder: str | Path) -> dict:

@@ -117,7 +117,8 @@ class ShardWriter:
         target = shard_path(self.out, len(self.entries))
         sha = write_shard(target, {name: arr[:n] for name, arr in block.items()}, self.out_size,
                           self.label_threshold, self.compression)
-        entry = ShardEntry(file=f"{SHARD_DIR}/{target.name}", rows=int(n), sha256=sha)
+        entry = ShardEntry(file=f"{SHARD_DIR}/{target.name}", rows=int(n), sha256=sha,
+                           bytes=target.stat().st_size)
         self.entries.append(entry)
         self._pending = [rest] if len(rest["label"]) else []
         self._pending_rows -= n
