@@ -6,10 +6,17 @@ from its part (every part is read front to back, one shard open at a time) and c
 shards of the config's rows_per_shard as a single build does, so the shards are byte-identical to
 those of a single-machine build with the same config and seed. Shards are written under temporary
 names and renamed; the manifest is written last, so a folder without one is an unfinished merge.
+
+A merge is resumable: after every shard `OUT/.merge.json` records the parts being merged (their
+config hash and shard sha256s) and the shards written. The same command run again keeps the
+recorded shards that are whole, skips their rows in the parts without reading them, and writes
+the rest; the result equals an uninterrupted merge. The record is removed once the manifest is
+written.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterator
@@ -17,9 +24,13 @@ from typing import Callable, Iterator
 import h5py
 import numpy as np
 
-from .manifest import DatasetError, Manifest
-from .schema import FIELDS
+from .atomic import write_json_atomic
+from .manifest import DatasetError, Manifest, ShardEntry, mesh_name
+from .schema import FIELDS, SHARD_DIR
 from .shards import ShardWriter, file_sha256, shard_files
+from .verify import shard_damage
+
+PROGRESS_NAME = ".merge.json"  # an unfinished merge: its inputs and the shards written so far
 
 
 @dataclass
@@ -33,7 +44,7 @@ class _Part:
 
 def _mesh_names(manifest: Manifest) -> list[str]:
     # Nodes may mount the mesh folder at different paths; object ids hash file content anyway.
-    return [Path(p).name for p in manifest.meshes]
+    return manifest.mesh_names()
 
 
 def _open_part(folder: Path) -> _Part:
@@ -50,9 +61,9 @@ def _open_part(folder: Path) -> _Part:
         raise DatasetError(f"PART_DIR {folder} (part {index}/{count}) is an unfinished build; run "
                            f"its `datagen build ... --part {index}/{count}` again to finish it.")
     files = manifest.meshes[index::count]
-    names = [Path(o.file).name for o in manifest.objects]
+    names = [mesh_name(o.file) for o in manifest.objects]
     rows = sum(entry.rows for entry in manifest.shards)
-    if names != [Path(f).name for f in files] or rows != sum(
+    if names != [mesh_name(f) for f in files] or rows != sum(
             o.datapoints for o in manifest.objects):
         raise DatasetError(f"PART_DIR {folder}: its manifest's objects or shard rows do not match "
                            f"part {index}/{count} of its mesh list; rebuild that part.")
@@ -104,23 +115,36 @@ class _PartRows:
     def take(self, n: int) -> Iterator[dict[str, np.ndarray]]:
         """The next n rows, as slices that each lie within one shard."""
         while n > 0:
-            if self.handle is None or self.at == self.entries[self.shard].rows:
+            if self.shard < 0 or self.at == self.entries[self.shard].rows:
                 self._next_shard()
+            if self.handle is None:
+                self._open()
             stop = min(self.at + n, self.entries[self.shard].rows)
             yield {name: self.handle[name][self.at:stop] for name in FIELDS}
             n -= stop - self.at
             self.at = stop
 
+    def skip(self, n: int) -> None:
+        """Move past the next n rows without reading them (they are in the merged shards already)."""
+        while n > 0:
+            if self.shard < 0 or self.at == self.entries[self.shard].rows:
+                self._next_shard()
+            step = min(n, self.entries[self.shard].rows - self.at)
+            self.at += step
+            n -= step
+
     def _next_shard(self) -> None:
         self.close()
         self.shard += 1
+        self.at = 0
+
+    def _open(self) -> None:
         path, entry = self.part.shards[self.shard], self.entries[self.shard]
         if file_sha256(path) != entry.sha256:
             raise DatasetError(f"PART_DIR {self.part.folder}: {entry.file} does not match its "
                                "sha256 in the manifest (a damaged or partial copy); copy or "
                                "rebuild that part.")
         self.handle = h5py.File(path, "r")
-        self.at = 0
 
     def close(self) -> None:
         if self.handle is not None:
@@ -149,30 +173,42 @@ def merge_parts(out: str | Path, part_dirs: list[str | Path], allow_partial: boo
                                  for p in parts}) > 1:
         warn("the parts were built with different package versions; the manifest records "
              f"those of {parts[0].folder}.")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise DatasetError(f"OUT {out} exists and is not empty; give a new or empty folder "
-                           "(one without manifest.json is an unfinished merge: delete it).")
+    inputs = {"config_hash": parts[0].manifest.config_hash, "count": count,
+              "parts": {str(p.index): [e.sha256 for e in p.manifest.shards] for p in parts}}
+    done = _resume_point(out, inputs)
 
     base = parts[0].manifest
+    progress = out / PROGRESS_NAME
+
+    def record() -> None:
+        write_json_atomic(progress, {"inputs": inputs,
+                                     "shards": [e.to_dict() for e in writer.entries]})
+
     writer = ShardWriter(out, base.config["shards"]["rows_per_shard"], base.out_size,
-                         base.label_threshold, base.config["shards"]["compression"])
+                         base.label_threshold, base.config["shards"]["compression"],
+                         entries=done, on_shard=lambda _entry: record())
     by_index = {part.index: part for part in parts}
     readers = {part.index: _PartRows(part) for part in parts}
     meshes, objects = [], []
     out.mkdir(parents=True, exist_ok=True)
+    record()
+    skip = sum(entry.rows for entry in done)  # rows, in global order, merged by an earlier run
     try:
         for global_index, mesh in enumerate(base.meshes):
             part = by_index.get(global_index % count)
             if part is None:
                 continue
             summary = part.manifest.objects[global_index // count]
-            for chunk in readers[part.index].take(summary.datapoints):
+            skipped = min(skip, summary.datapoints)
+            readers[part.index].skip(skipped)
+            skip -= skipped
+            for chunk in readers[part.index].take(summary.datapoints - skipped):
                 if np.any(chunk["object_id"] != summary.object_id):
                     raise DatasetError(f"PART_DIR {part.folder}: the rows of {summary.name} "
                                        "in its shards carry another object_id; rebuild that part.")
                 writer.append(chunk)
-            meshes.append(mesh)
-            objects.append(summary)
+            meshes.append(mesh_name(mesh))  # older parts hold the paths as given
+            objects.append(replace(summary, file=mesh_name(summary.file)))
         writer.close()  # the last, shorter shard
     finally:
         for reader in readers.values():
@@ -182,4 +218,35 @@ def merge_parts(out: str | Path, part_dirs: list[str | Path], allow_partial: boo
                        objects=objects, shards=writer.entries)
     manifest.update_totals()
     manifest.write(out)
+    progress.unlink()
     return manifest.to_dict()
+
+
+def _resume_point(out: Path, inputs: dict) -> list[ShardEntry]:
+    """The whole shards of an unfinished merge of the same parts in `out` (a new merge: none);
+    DatasetError if `out` holds anything else."""
+    progress = out / PROGRESS_NAME
+    if not progress.is_file():
+        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+            raise DatasetError(f"OUT {out} exists and is not empty; give a new or empty folder.")
+        return []
+    try:
+        record = json.loads(progress.read_text())
+        recorded_inputs = record["inputs"]
+        done = [ShardEntry(**entry) for entry in record["shards"]]
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise DatasetError(f"{progress}: not a whole merge record ({exc}); delete OUT {out} "
+                           "and merge again.") from None
+    if recorded_inputs != inputs:
+        raise DatasetError(f"OUT {out} holds an unfinished merge of other parts (or of parts "
+                           "rebuilt since); give the same PART_DIRs to finish it, or a new "
+                           "folder.")
+    for k, entry in enumerate(done):  # from the first shard that is not whole, write again
+        if shard_damage(out, entry) is not None:
+            done = done[:k]
+            break
+    listed = {entry.file for entry in done}
+    for path in (out / SHARD_DIR).glob("*"):  # a shard renamed after the last record, temporaries
+        if f"{SHARD_DIR}/{path.name}" not in listed:
+            path.unlink()
+    return done

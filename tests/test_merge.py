@@ -141,3 +141,68 @@ def test_cli_refuses_a_bad_part(meshes, tmp_path, capsys):
                      "--part", bad, "--quiet"]) == 2
         assert f"--part {bad}" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_interrupted_merge_resumes_to_the_uninterrupted_result(single, parts, tmp_path,
+                                                               monkeypatch):
+    import datagen.shards
+    from datagen.verify import verify_dataset
+
+    out = tmp_path / "merged"
+    write, written = datagen.shards.write_shard, []
+
+    def write_two_then_stop(path, *args, **kwargs):
+        if len(written) == 2:
+            raise KeyboardInterrupt  # as Ctrl-C would, between two shards
+        written.append(Path(path).name)
+        return write(path, *args, **kwargs)
+
+    monkeypatch.setattr(datagen.shards, "write_shard", write_two_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        merge_parts(out, parts)
+    assert not (out / "manifest.json").exists()
+    record = json.loads((out / ".merge.json").read_text())
+    assert [e["file"] for e in record["shards"]] == ["shards/shard-00000.h5",
+                                                     "shards/shard-00001.h5"]
+    # What a kill -9 can leave besides: a temporary, and a shard renamed before it was recorded.
+    (out / "shards" / "shard-00002.h5.tmp").write_bytes(b"partial")
+    shutil.copy(out / "shards" / "shard-00001.h5", out / "shards" / "shard-00002.h5")
+    kept = {e["file"]: (out / e["file"]).stat().st_mtime_ns for e in record["shards"]}
+    with pytest.raises(DatasetError, match="unfinished merge of other parts"):
+        merge_parts(out, [parts[0], parts[2]], allow_partial=True)
+
+    written.clear()
+    monkeypatch.setattr(datagen.shards, "write_shard",
+                        lambda path, *a, **k: (written.append(Path(path).name),
+                                               write(path, *a, **k))[1])
+    assert main(["merge", str(out), *map(str, parts), "--quiet"]) == 0
+    whole = read_manifest(single)
+    assert len(written) == len(whole["shards"]) - 2  # the recorded shards are kept, not redone
+    assert {f: (out / f).stat().st_mtime_ns for f in kept} == kept
+    assert read_manifest(out)["shards"] == whole["shards"]
+    for entry in whole["shards"]:
+        assert _sha256(out / entry["file"]) == _sha256(single / entry["file"])
+    assert sorted(p.name for p in (out / "shards").iterdir()) == \
+        sorted(p.name for p in (single / "shards").iterdir())
+    assert not (out / ".merge.json").exists()
+    assert verify_dataset(out).ok
+
+
+def test_parts_with_full_mesh_paths_merge_into_relative_ones(single, parts, tmp_path):
+    """Part manifests written before relative mesh paths hold the paths as given."""
+    old = []
+    for folder in parts:
+        copy = tmp_path / folder.name
+        shutil.copytree(folder, copy)
+        manifest = read_manifest(copy)
+        manifest["meshes"] = [f"/mnt/node/meshes/{name}" for name in manifest["meshes"]]
+        for o in manifest["objects"]:
+            o["file"] = f"/mnt/node/meshes/{o['file']}"
+        write_json_atomic(copy / "manifest.json", manifest)
+        old.append(copy)
+    merged = merge_parts(tmp_path / "merged", old)
+    whole = read_manifest(single)
+    assert merged["meshes"] == whole["meshes"] == ["bread.stl", "broken.obj", "duck.obj",
+                                                   "jenga.obj"]
+    assert [o["file"] for o in merged["objects"]] == whole["meshes"]
+    assert merged["shards"] == whole["shards"]
