@@ -6,6 +6,8 @@ the order of the sorted mesh files, so the dataset depends only on the seed and 
 the worker count or on which object finishes first. After every shard the manifest records the
 cursor (next object, rows of it already written); a killed build, run again, restarts from that
 cursor and reuses whatever staging files are whole, and the result equals an uninterrupted build.
+A resumed build first checks the size and sha256 of every shard the manifest lists and rebuilds
+the missing or damaged ones from the objects whose rows they hold (`_repair_shards`).
 
 A build may be one part of a dataset spread over several machines (`part=(I, N)`: the objects
 whose index in the mesh list is I modulo N); `datagen merge` (datagen/merge.py) joins the parts.
@@ -318,6 +320,8 @@ def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
         reason = shard_damage(out, entry)
         if reason is not None:
             damaged[k] = reason
+        elif entry.bytes is None:  # a manifest from before sizes were recorded
+            entry.bytes = (out / entry.file).stat().st_size
     run.check_seconds = time.perf_counter() - start
     if not damaged:
         return
@@ -366,6 +370,11 @@ def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
         bar.close()
 
     rows_of = {i: _read_staged(staged[i])[1] for i in indices}
+    for i in indices:
+        if rows_of[i] is None or len(rows_of[i]["label"]) < counts[i]:
+            raise BuildError(f"--meshes: {meshes[i].name} now yields fewer datapoints than the "
+                             f"dataset in {out} holds of it (did it change?), so its shards "
+                             "cannot be rebuilt; restore the file or build into a new --out.")
     for k in sorted(damaged):
         entry = manifest.shards[k]
         pieces = []

@@ -139,8 +139,9 @@ def _resume_note(out: str, manifest: dict, run) -> str | None:
     checked = (f"its {len(manifest['shards'])} shards match the manifest (size and sha256 "
                f"checked in {run.check_seconds:.1f} s)")
     if run.shards_repaired:
-        return (f"rebuilt {len(run.shards_repaired)} damaged or missing shards "
-                f"({', '.join(run.shards_repaired)}) byte-identical to the manifest's")
+        count = len(run.shards_repaired)
+        return (f"rebuilt {count} damaged or missing shard{'s' if count > 1 else ''} "
+                f"({', '.join(run.shards_repaired)}), byte-identical to the manifest's")
     if not run.objects_built:
         return f"nothing left to do: {out} is complete and {checked}"
     return None

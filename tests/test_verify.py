@@ -149,7 +149,7 @@ def test_cli_resume_reports_nothing_left_or_the_repair(meshes, copy, tmp_path, c
     _flip_byte(copy / "shards/shard-00002.h5")
     assert main(command) == 0
     out = capsys.readouterr().out
-    assert "rebuilt 1 damaged or missing shards (shards/shard-00002.h5)" in out
+    assert "rebuilt 1 damaged or missing shard (shards/shard-00002.h5), byte-identical" in out
     assert "datapoints/s" not in out
 
 
@@ -256,3 +256,42 @@ def test_schema_1_dataset_verifies(copy):
 def test_verify_refuses_a_folder_without_manifest(tmp_path, capsys):
     assert main(["verify", str(tmp_path)]) == 2
     assert "no manifest.json" in capsys.readouterr().err
+
+
+def test_damaged_shard_of_an_interrupted_build_is_rebuilt_on_resume(meshes, tmp_path,
+                                                                    monkeypatch):
+    """100 rows per shard: shard 0 is bread's first 100 rows, shard 1 bread's last 50 and duck's
+    first 50; the build stops before jenga, so the cursor is at duck, row 50."""
+    config = from_dict({**SMALL, "shards": {"rows_per_shard": 100}})
+    whole = tmp_path / "whole"
+    build_dataset(meshes, whole, config, workers=1, progress=False)
+    out = tmp_path / "data"
+    stage = datagen.build._stage_object
+
+    def stop_at_jenga(path, *args):
+        if Path(path).name == "jenga.obj":
+            raise KeyboardInterrupt
+        stage(path, *args)
+
+    monkeypatch.setattr(datagen.build, "_stage_object", stop_at_jenga)
+    with pytest.raises(KeyboardInterrupt):
+        build_dataset(meshes, out, config, workers=1, progress=False)
+    manifest = read_manifest(out)
+    assert manifest["cursor"] == {"object": 2, "row": 50}
+    assert [e["rows"] for e in manifest["shards"]] == [100, 100]
+    report = verify_dataset(out)
+    assert report.damaged == [] and report.problems[0].startswith("the build is unfinished")
+
+    _flip_byte(out / SHARD_1)
+    assert verify_dataset(out).damaged == [SHARD_1]
+    staged = []
+    monkeypatch.setattr(datagen.build, "_stage_object",
+                        lambda path, *args: (staged.append(Path(path).name), stage(path, *args)))
+    run = BuildRun()
+    build_dataset(meshes, out, config, workers=1, progress=False, run=run)
+    # bread for shard 1 (duck's staging file, whole, is left from the interrupted run), then
+    # jenga to finish.
+    assert staged == ["bread.stl", "jenga.obj"]
+    assert run.shards_repaired == [SHARD_1] and run.objects_built == 2  # duck and jenga
+    assert read_manifest(out)["shards"] == read_manifest(whole)["shards"]
+    assert verify_dataset(out).ok
