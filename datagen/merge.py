@@ -125,7 +125,7 @@ class _PartRows:
             self.at = stop
 
     def skip(self, n: int) -> None:
-        """Move past the next n rows without reading them (they are in the merged shards already)."""
+        """Move past the next n rows without reading them (already in the merged shards)."""
         while n > 0:
             if self.shard < 0 or self.at == self.entries[self.shard].rows:
                 self._next_shard()

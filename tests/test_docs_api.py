@@ -21,4 +21,5 @@ def test_api_walkthrough_runs(tmp_path, monkeypatch):
     assert namespace["images"].shape[1:] == (32, 32)
     assert namespace["robust"].shape == (len(namespace["grasps"]),)
     assert namespace["manifest"]["totals"]["datapoints"] > 0
+    assert namespace["report"].ok
     assert os.path.isdir(tmp_path / "out" / "shards")
