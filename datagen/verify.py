@@ -253,7 +253,8 @@ def format_report(report: Report) -> str:
     lines += [f"warning: {warning}" for warning in report.warnings]
     total = len(report.shards)
     if report.ok:
-        lines.append(f"{report.dataset}: {total} shards, {report.rows} datapoints, schema "
+        lines.append(f"{report.dataset}: {total} shard{'' if total == 1 else 's'}, "
+                     f"{report.rows} datapoints, schema "
                      f"{report.schema_version}: every shard matches the manifest "
                      f"({report.seconds:.1f} s)")
     elif report.damaged:
