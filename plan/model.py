@@ -1,7 +1,8 @@
 """A trained run as a grasp scorer: its network, normalisation and the dataset settings it saw.
 
-The network is rebuilt from best.pt the way `train eval` does it (train.checkpoint, train.models)
-and fed the run's normalisation (train.normalisation). Crop sizes, gripper, label threshold,
+The network is rebuilt from best.pt the way `train eval` does it (`train.checkpoint.load_network`,
+which reads the lean best.pt and the full one of older runs) and fed the run's normalisation
+(kept in a lean best.pt, else the run's normalisation.json). Crop sizes, gripper, label threshold,
 camera ranges and physics come from the manifest of the dataset the run was trained on, so a
 planning crop is cut exactly as a training crop was (datagen.crops.crop_grasps).
 """
@@ -19,9 +20,8 @@ from datagen.crops import crop_grasps
 from datagen.schema import MANIFEST_NAME
 from datagen.shards import DatasetError, read_manifest
 from plan.grasps import ImageGrasps, camera_grasps
-from train.checkpoint import load_checkpoint, pick_device
+from train.checkpoint import load_network, pick_device
 from train.config import read_run_config
-from train.models import build_model
 from train.normalisation import load_normalisation, network_inputs
 
 
@@ -109,13 +109,9 @@ def load_planning_model(run: str | Path, device: str = "cpu") -> PlanningModel:
         raise DatasetError(f"--model {run}: no best.pt in it; give a run folder written by "
                            "`train fit` (it writes best.pt at its first validation).")
     config = read_run_config(run)
-    norm = load_normalisation(run)
-    checkpoint = load_checkpoint(run / "best.pt")
     torch_device = pick_device(device)
-    network = build_model(checkpoint["arch"], checkpoint["out_size"],
-                          checkpoint.get("gqcnn2_second_pool", False))
-    network.load_state_dict(checkpoint["model"])
-    network.to(torch_device, memory_format=torch.channels_last).eval()
+    network, checkpoint = load_network(run / "best.pt", torch_device)  # lean, or an older full one
+    norm = checkpoint.get("norm") or load_normalisation(run)
     data = Path(config.data)
     build = dataset_build_config(data)
     if (data / MANIFEST_NAME).is_file() and build.crops.out_size != checkpoint["out_size"]:

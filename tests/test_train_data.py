@@ -10,7 +10,7 @@ from datagen.shards import DatasetError
 from train.data import open_dataset
 from train.loader import BlockShuffleStream, _round_robin_resume, make_loader
 from train.normalisation import compute_normalisation
-from train.split import make_split, split_rows
+from train.split import make_split, split_rows, split_sides
 from train_fixtures import make_rows, write_dexnet, write_shards
 
 
@@ -72,26 +72,52 @@ def test_dexnet_reader_honours_an_exported_label_threshold(rows, tmp_path):
 
 @pytest.mark.parametrize("kind", ["image", "view", "pose", "object", "datapoint"])
 def test_split_never_leaks(shards, kind):
-    split = make_split(shards, kind, 0.8, seed=3)
-    train, val = split_rows(shards, split)
-    assert len(np.intersect1d(train, val)) == 0 and len(train) + len(val) == len(shards)
+    split = make_split(shards, kind, 0.1, 0.1, seed=3)
+    sides = split_sides(shards, split)
+    train, val, test = sides["train"], sides["val"], sides["test"]
+    assert split_rows(shards, split)[0].tolist() == train.tolist()
+    assert split_rows(shards, split)[1].tolist() == val.tolist()
+    for a, b in ((train, val), (train, test), (val, test)):
+        assert len(np.intersect1d(a, b)) == 0
+    assert len(train) + len(val) + len(test) == len(shards)
     if kind in ("image", "datapoint"):  # Dex-Net's image-wise split: random over datapoints
-        assert len(train) == 96 and split["id_field"] == "row"
-        # Crops of one rendered image fall on both sides, as in Dex-Net's benchmark.
+        assert (len(train), len(val), len(test)) == (96, 12, 12) and split["id_field"] == "row"
+        # Crops of one rendered image fall on several sides, as in Dex-Net's benchmark.
         ids = shards.ids["image_id"]
         assert len(np.intersect1d(ids[train], ids[val])) > 0
     else:
         field = {"view": "image_id", "pose": "pose_id", "object": "object_id"}[kind]
         ids = shards.ids[field]
-        assert len(np.intersect1d(ids[train], ids[val])) == 0
-        n_ids = len(np.unique(ids))
-        assert len(split["train_ids"]) == round(0.8 * n_ids)
-        assert sorted(split["train_ids"] + split["val_ids"]) == np.unique(ids).tolist()
+        for a, b in ((train, val), (train, test), (val, test)):
+            assert len(np.intersect1d(ids[a], ids[b])) == 0
+        n_ids = len(np.unique(ids))  # view 30, pose 15, object 5
+        expected = {30: (24, 3, 3), 15: (11, 2, 2), 5: (3, 1, 1)}[n_ids]  # 10% of 5 rounds to 0:
+        # each side keeps at least one id
+        assert tuple(len(split[f"{s}_ids"]) for s in ("train", "val", "test")) == expected
+        assert sorted(split["train_ids"] + split["val_ids"] + split["test_ids"]) == np.unique(ids).tolist()
+
+
+@pytest.mark.parametrize("val, test", [(0.2, 0.1), (0.15, 0.25), (0.3, 0.0)])
+def test_split_fractions_are_respected(shards, val, test):
+    split = make_split(shards, "image", val, test, seed=0)  # 120 rows
+    assert len(split["val_ids"]) == round(val * 120) and len(split["test_ids"]) == round(test * 120)
+    assert len(split["train_ids"]) == 120 - round(val * 120) - round(test * 120)
+    assert split["train_fraction"] == pytest.approx(1 - val - test)
+
+
+def test_an_older_two_way_split_reads_with_an_empty_test_side(shards):
+    split = make_split(shards, "pose", 0.2, 0.0, seed=1)
+    old = {k: v for k, v in split.items() if k not in ("test_ids", "val_fraction", "test_fraction")}
+    old["train_fraction"] = 0.8
+    sides = split_sides(shards, old)
+    assert len(sides["test"]) == 0 and len(sides["train"]) + len(sides["val"]) == len(shards)
+    assert sides["val"].tolist() == split_sides(shards, split)["val"].tolist()
 
 
 def test_image_and_datapoint_are_one_split(shards):
-    a, b = make_split(shards, "image", 0.8, 5), make_split(shards, "datapoint", 0.8, 5)
+    a, b = make_split(shards, "image", 0.1, 0.1, 5), make_split(shards, "datapoint", 0.1, 0.1, 5)
     assert a["train_ids"] == b["train_ids"] and a["val_ids"] == b["val_ids"]
+    assert a["test_ids"] == b["test_ids"]
 
 
 def test_fingerprint_names_the_content(rows, tmp_path):
@@ -102,13 +128,13 @@ def test_fingerprint_names_the_content(rows, tmp_path):
     other = {k: v[:-8] for k, v in rows.items()}
     c = open_dataset(write_shards(tmp_path / "c", other))
     assert fingerprint(a) == fingerprint(b) != fingerprint(c)
-    assert make_split(a, "pose", 0.8, 0)["fingerprint"] == fingerprint(a)
+    assert make_split(a, "pose", 0.1, 0.1, 0)["fingerprint"] == fingerprint(a)
 
 
 def test_split_is_seeded(shards):
-    a = make_split(shards, "pose", 0.8, seed=1)
-    assert a == make_split(shards, "pose", 0.8, seed=1)
-    assert a["val_ids"] != make_split(shards, "pose", 0.8, seed=2)["val_ids"]
+    a = make_split(shards, "pose", 0.1, 0.1, seed=1)
+    assert a == make_split(shards, "pose", 0.1, 0.1, seed=1)
+    assert a["val_ids"] != make_split(shards, "pose", 0.1, 0.1, seed=2)["val_ids"]
     json.dumps(a)  # written as split.json
 
 
@@ -116,7 +142,7 @@ def test_split_of_one_object_is_an_error(rows, tmp_path):
     one = {k: v[:24] for k, v in rows.items()}  # the first object only
     ds = open_dataset(write_shards(tmp_path, one))
     with pytest.raises(DatasetError, match="--split object"):
-        make_split(ds, "object", 0.8, 0)
+        make_split(ds, "object", 0.1, 0.1, 0)
 
 
 def test_normalisation_uses_training_rows_only(rows, tmp_path):

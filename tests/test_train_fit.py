@@ -76,7 +76,7 @@ def test_run_folder_and_eval(data, tmp_path, capsys):
     val = _log(run, "val")
     assert len(val) == 2 and len(_log(run)) == metrics["step"]  # one validation per epoch
     capsys.readouterr()
-    assert main(["eval", str(run), "--json", "--device", "cpu"]) == 0
+    assert main(["eval", str(run), "--json", "--device", "cpu", "--side", "val"]) == 0
     report = json.loads(capsys.readouterr().out)
     # eval reads best.pt on the same validation rows: the numbers fit.py recorded for it
     assert report["accuracy"] == pytest.approx(metrics["best"]["accuracy"])
@@ -94,7 +94,7 @@ def test_run_folder_and_eval(data, tmp_path, capsys):
     assert everything["n"] == 128 and everything["temperature"] == pytest.approx(report["temperature"])
     assert "validation side" in everything["calibrated"]["fitted_on"]
     assert "calibrated_held_out" not in everything
-    assert main(["eval", str(run), "--device", "cpu"]) == 0
+    assert main(["eval", str(run), "--device", "cpu", "--side", "val"]) == 0
     text = capsys.readouterr().out
     assert "raw (T = 1)" in text and "fitted on these same rows" in text and "held out" in text
 

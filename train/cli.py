@@ -9,6 +9,7 @@ import sys
 from datagen.config import ConfigError
 from datagen.shards import DatasetError
 from train.config import ARCHS, DEVICES, OPTIMIZERS, SPLITS, load_config, read_run_config, validate
+from train.recipes import RECIPES
 
 # flags a resumed run may change; everything else is fixed by the run's config.json
 RESUME_FLAGS = ("data", "epochs", "steps", "workers", "device")
@@ -21,6 +22,7 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--data", help="dataset folder (datagen build output or Dex-Net 2.0 tensors/)")
     fit.add_argument("--out", required=True, help="run folder to write")
     fit.add_argument("--split", choices=SPLITS)
+    _split_and_recipe_flags(fit)
     fit.add_argument("--arch", choices=ARCHS)
     fit.add_argument("--aug", help="none | all | comma list of sym,mult,multz,gp")
     fit.add_argument("--epochs", type=int)
@@ -36,17 +38,22 @@ def _parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("eval", help="evaluate a run's best checkpoint")
     ev.add_argument("run", help="run folder written by train fit")
     ev.add_argument("--data", help="evaluate on every row of this dataset instead")
+    ev.add_argument("--side", choices=("test", "val"), default="test",
+                    help="side of the run's split to score (default test)")
     ev.add_argument("--json", action="store_true", help="print the report as JSON")
     ev.add_argument("--device", choices=DEVICES, default="auto")
     return parser
 
 
 def _fit(args: argparse.Namespace) -> int:
+    if args.seeds is not None:
+        return _fit_seeds(args)
     from train.fit import fit
 
     keys = ("data", "split", "arch", "aug", "epochs", "steps", "seed", "batch_size", "lr",
             "optimizer", "workers", "device")
     given = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
+    given.update(_split_and_recipe_given(args))
     if args.resume:
         fixed = sorted(set(given) - set(RESUME_FLAGS)) + (["config"] if args.config else [])
         if fixed:
@@ -77,7 +84,7 @@ def _fit(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from train.evaluate import evaluate
 
-    report = evaluate(args.run, args.data, device=args.device)
+    report = evaluate(args.run, args.data, device=args.device, side=args.side)
     if args.json:
         print(json.dumps(report, indent=2, default=float))
         return 0
@@ -93,7 +100,74 @@ def _eval(args: argparse.Namespace) -> int:
         held_out = report["calibrated_held_out"]
         print(f"  temperature held out (fitted on one half, scored on the other): "
               f"ECE {held_out['ece']:.4f}, loss {held_out['loss']:.4f}")
+    if "final" in report:
+        final = report["final"]
+        print(f"  final checkpoint (step {final['checkpoint_step']}): accuracy {final['accuracy']:.4f}"
+              f"  loss {final['loss']:.4f}  AUC {final['auc']:.4f}  AP {final['ap']:.4f}"
+              f"  ECE {final['ece']:.4f}  calibrated ECE {final['calibrated']['ece']:.4f}")
     print(f"  plots: calibration.png roc.png pr.png learning_curves.png in {report['run']}")
+    return 0
+
+
+def _split_and_recipe_flags(fit: argparse.ArgumentParser) -> None:
+    fit.add_argument("--val-fraction", dest="val_fraction", type=float,
+                     help="share of the split's ids on the validation side (default 0.1)")
+    fit.add_argument("--test-fraction", dest="test_fraction", type=float,
+                     help="share of the split's ids on the test side (default 0.1; 0: none)")
+    fit.add_argument("--recipe", choices=tuple(RECIPES),
+                     help="default (seed paper's Adam) | dexnet2 (gqcnn's SGD recipe)")
+    fit.add_argument("--seeds", help="comma list: one run per seed into OUT/seed-N")
+
+
+def _split_and_recipe_given(args: argparse.Namespace) -> dict:
+    given = {k: getattr(args, k) for k in ("val_fraction", "test_fraction", "recipe")
+             if getattr(args, k) is not None}
+    if {"val_fraction", "test_fraction"} & set(given) and not args.resume:
+        given["train_fraction"] = 0.0  # the flags win over an older config file's train_fraction
+    return given
+
+
+def _fit_seeds(args: argparse.Namespace) -> int:
+    """`--seeds 0,1,2`: one `train fit` per seed into OUT/seed-N, one after another. With
+    --resume, each seed's run is resumed; a seed not started yet is started from the config of
+    the first seed that was, with its own seed."""
+    import dataclasses
+    import os
+    from pathlib import Path
+
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        seeds = []
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ConfigError(f"--seeds {args.seeds!r}: give a comma list of distinct integers, e.g. 0,1,2.")
+    if args.seed is not None:
+        raise ConfigError("--seed and --seeds: give one of them.")
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise ConfigError("--seeds runs its fits one after another in one process; under torchrun "
+                          "loop over --seed in the shell (docs/training.md).")
+    out = Path(args.out)
+    started = [s for s in seeds if (out / f"seed-{s}" / "config.json").is_file()]
+    if args.resume and not started:
+        raise ConfigError(f"--resume: no {out}/seed-N of --seeds {args.seeds} holds a run; start "
+                          "them without --resume.")
+    if not args.resume and started:
+        raise ConfigError(f"--out {out}: seed-{started[0]} already holds a run; pass --resume to "
+                          "continue the seeds or choose another --out.")
+    for seed in seeds:
+        folder = out / f"seed-{seed}"
+        print(f"{folder}: seed {seed} ({seeds.index(seed) + 1} of {len(seeds)})", flush=True)
+        one = argparse.Namespace(**{**vars(args), "seeds": None, "seed": seed, "out": str(folder)})
+        if args.resume and seed not in started:
+            from train.fit import fit
+
+            template = read_run_config(out / f"seed-{started[0]}")
+            given = {k: getattr(args, k) for k in RESUME_FLAGS if getattr(args, k) is not None}
+            fit(validate(dataclasses.replace(template, **given, seed=seed, out=str(folder))))
+            continue
+        if args.resume:
+            one.seed = None  # the seed is the run's own, in its config.json
+        _fit(one)
     return 0
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from datagen.config import ConfigError, load_yaml_config, merge_config
+from train.recipes import INITS, RECIPES
 
 SPLITS = ("image", "view", "pose", "object", "datapoint")
 ARCHS = ("gqcnn2", "improved")
@@ -31,7 +32,10 @@ class TrainConfig:
     # image: Dex-Net's image-wise split, random over datapoints (datapoint is an alias);
     # view | pose | object: by image_id (every crop of one rendered image), pose_id, object_id
     split: str = "image"
-    train_fraction: float = 0.8  # share of ids (or rows, for image) on the training side
+    # shares of ids (or rows, for image) on the validation and test sides; training gets the rest
+    val_fraction: float = 0.1  # picks the best checkpoint and fits eval's temperature
+    test_fraction: float = 0.1  # scored by `train eval` only; 0: no test side (a two-way split)
+    train_fraction: float = 0.0  # older key: > 0 gives validation 1 - it - test_fraction (then 0)
     # model
     arch: str = "improved"  # gqcnn2 (Dex-Net 2.0) | improved (seed paper)
     gqcnn2_second_pool: bool = False  # gqcnn2 only: the later config's pool after conv2_2
@@ -42,6 +46,7 @@ class TrainConfig:
     gp_grid: int = 8  # GP noise is drawn on a gp_grid x gp_grid grid, upsampled bicubically
     gp_sigma: float = 0.005  # metres, std of the GP noise grid values
     # optimisation
+    recipe: str = "default"  # default (these values) | dexnet2 (gqcnn's, train/recipes.py)
     epochs: int = 5  # Dex-Net 2.0 trained 5 epochs; ignored when steps > 0
     steps: int = 0  # total optimizer steps; 0: run `epochs` epochs
     batch_size: int = 128  # per process (per rank under torchrun)
@@ -49,6 +54,8 @@ class TrainConfig:
     lr: float = 0.0  # 0: the optimizer's reference rate, adam 1e-4 / sgd 0.01
     lr_decay: float = 0.95  # multiplied into the lr every lr_decay_steps steps
     lr_decay_steps: int = 50000
+    lr_decay_epochs: float = 0.0  # > 0: decay every this many epochs instead (dexnet2: 0.66)
+    init: str = "default"  # default (torch's) | he (truncated normal, std sqrt(2 / fan_in))
     weight_decay: float = 1e-5  # L2 penalty added to the gradient (both optimizers)
     momentum: float = 0.9  # sgd only
     class_weight: str = "none"  # none | balanced: weight classes by n / (2 n_class) in the loss
@@ -92,8 +99,12 @@ def validate(config: TrainConfig) -> TrainConfig:
         raise ConfigError(
             f"--aug {config.aug!r}: give none, all, or a comma list of {','.join(AUGMENTATIONS)}."
         )
-    if not 0.0 < config.train_fraction < 1.0:
-        raise ConfigError(f"train_fraction {config.train_fraction}: give a value in (0, 1).")
+    config = _resolve_fractions(config)
+    if config.recipe not in RECIPES or config.init not in INITS:
+        key, valid = ("recipe", RECIPES) if config.recipe not in RECIPES else ("init", INITS)
+        raise ConfigError(f"--{key} {getattr(config, key)!r}: choose one of {', '.join(valid)}.")
+    if config.lr_decay_epochs < 0:
+        raise ConfigError(f"lr_decay_epochs {config.lr_decay_epochs}: must not be negative.")
     positive = {"batch_size": config.batch_size, "lr_decay_steps": config.lr_decay_steps,
                 "block_rows": config.block_rows, "window_batches": config.window_batches,
                 "checkpoint_every": config.checkpoint_every, "log_every": config.log_every,
@@ -109,9 +120,33 @@ def validate(config: TrainConfig) -> TrainConfig:
     return config
 
 
+def _resolve_fractions(config: TrainConfig) -> TrainConfig:
+    """`config` with its val_fraction and test_fraction checked; an older config's
+    train_fraction (> 0) is turned into the val_fraction it and the test side leave (and reset
+    to 0). ConfigError naming the keys when a side would be empty or the shares exceed 1."""
+    test, val = config.test_fraction, config.val_fraction
+    if config.train_fraction > 0:
+        if not config.train_fraction < 1.0:
+            raise ConfigError(f"train_fraction {config.train_fraction}: give a value in (0, 1).")
+        val = round(1.0 - config.train_fraction - test, 10)
+        if val <= 0:
+            raise ConfigError(f"train_fraction {config.train_fraction} with --test-fraction {test} "
+                              "leaves no validation side; drop train_fraction and give "
+                              "--val-fraction and --test-fraction.")
+    if not 0.0 <= test < 1.0 or not 0.0 < val < 1.0 or val + test >= 1.0:
+        raise ConfigError(f"--val-fraction {val} and --test-fraction {test}: give shares with "
+                          "val > 0, test >= 0 and val + test < 1.")
+    return dataclasses.replace(config, val_fraction=val, test_fraction=test, train_fraction=0.0)
+
+
 def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> TrainConfig:
-    """Defaults, then the YAML file at `path` (if any), then `overrides` (flat dict of keys)."""
-    return validate(load_yaml_config(TrainConfig(), path, overrides))
+    """Defaults, then the YAML file at `path` (if any), then `overrides` (flat dict of keys).
+    A `recipe` (in either) replaces the defaults it names before the file and flags apply."""
+    config = load_yaml_config(TrainConfig(), path, overrides)
+    if RECIPES.get(config.recipe):
+        base = dataclasses.replace(TrainConfig(), recipe=config.recipe, **RECIPES[config.recipe])
+        config = load_yaml_config(base, path, overrides)
+    return validate(config)
 
 
 def read_run_config(run: str | Path) -> TrainConfig:
@@ -123,4 +158,25 @@ def read_run_config(run: str | Path) -> TrainConfig:
         raise ConfigError(f"{path}: not found; give a run folder written by `train fit`.") from None
     except json.JSONDecodeError:
         raise ConfigError(f"{path}: not valid JSON; the run folder is damaged.") from None
+    if isinstance(values, dict):
+        values = _older_run_config(values, Path(run))
     return validate(merge_config(TrainConfig(), values, str(path)))
+
+
+def _older_run_config(values: dict[str, Any], run: Path) -> dict[str, Any]:
+    """config.json values of a run written by an older graspforge, read as it was meant: a
+    train_fraction without val_fraction was a two-way split (validation 1 - train_fraction, no
+    test side), and a relative data path, which named the folder from wherever `train fit` ran,
+    is looked up from the current directory, then from the run folder and each folder above it.
+    New runs store val_fraction and an absolute data path, which pass unchanged."""
+    values = dict(values)
+    if "val_fraction" not in values and "train_fraction" in values:
+        values.update(val_fraction=round(1.0 - values["train_fraction"], 10), test_fraction=0.0,
+                      train_fraction=0.0)
+    data = values.get("data")
+    if isinstance(data, str) and data and not Path(data).is_absolute() and not Path(data).exists():
+        for folder in (run.resolve(), *run.resolve().parents):
+            if (folder / data).exists():
+                values["data"] = str(folder / data)
+                break
+    return values

@@ -1,10 +1,12 @@
 """`train eval`: accuracy, loss, ROC AUC, AP, confusion counts and calibration of a trained run.
 
-Predictions come from best.pt on the validation side of the run's split (or on every row of
-another dataset given with --data). The top-level metrics are the raw network's. A temperature T
-is fitted on the run's validation logits (NLL) and the temperature-scaled metrics are reported
-under `calibrated`, with `fitted_on` saying where T came from: on the validation side itself
-(no --data) they are optimistic, so `calibrated_held_out` adds a 2-fold cross-fit (T fitted on
+Predictions of best.pt (the checkpoint validation chose) on the test side of the run's split by
+default, on the validation side with `side="val"`, or on every row of another dataset given with
+--data; the final checkpoint (last.pt) is scored on the same rows under `final`. The top-level
+metrics are the raw network's. A temperature T is fitted on the run's validation logits (NLL),
+never on the rows scored unless they are the validation side, and the temperature-scaled metrics
+are reported under `calibrated`, with `fitted_on` saying where T came from: on the validation
+side itself they are optimistic, so `calibrated_held_out` adds a 2-fold cross-fit (T fitted on
 one half of the rows, applied to the other). Results go to eval.json and PNG plots
 (calibration with per-bin counts, ROC, PR, learning curves) into the run folder.
 """
@@ -15,22 +17,21 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from datagen.atomic import write_text_atomic
 from datagen.shards import DatasetError
-from train.checkpoint import load_checkpoint, pick_device
+from train.checkpoint import load_network, pick_device
 from train.config import read_run_config
 from train.data import open_dataset
 from train.fit import predict
 from train.loader import BlockShuffleStream
 from train.metrics import fit_temperature, margins, probabilities, reliability, summarise
-from train.models import build_model
 from train.normalisation import load_normalisation
-from train.split import load_split, split_rows
+from train.split import load_split, split_sides
 
 
 CALIBRATED_KEYS = ("loss", "ece", "accuracy")
+SIDES = {"test": "test", "val": "validation"}  # --side: what train eval scores
 
 
 def cross_fitted_calibration(labels: np.ndarray, logits: np.ndarray, seed: int = 0) -> dict:
@@ -49,54 +50,81 @@ def cross_fitted_calibration(labels: np.ndarray, logits: np.ndarray, seed: int =
 
 
 def evaluate(run: str | Path, data: str | Path | None = None, device: str = "auto",
-             workers: int = 0, plots: bool = True) -> dict:
-    """Metrics of the run's best checkpoint; writes eval.json (and the plots) into `run`."""
+             workers: int = 0, plots: bool = True, side: str = "test") -> dict:
+    """Metrics of the run's best checkpoint on the `side` ("test" | "val") of its split, or on
+    every row of `data`, with those of the final checkpoint (last.pt) under "final"; writes
+    eval.json (and the plots, of the best checkpoint) into `run`."""
     run = Path(run)
     if not run.is_dir():
         raise DatasetError(f"{run}: no such run folder; give the --out folder of `train fit`.")
+    if side not in SIDES:
+        raise DatasetError(f"--side {side!r}: choose one of {', '.join(SIDES)}.")
     config = read_run_config(run)
-    norm = load_normalisation(run)
-    checkpoint = load_checkpoint(run / "best.pt")
     torch_device = pick_device(device)
-    model = build_model(checkpoint["arch"], checkpoint["out_size"], checkpoint["gqcnn2_second_pool"])
-    model.load_state_dict(checkpoint["model"])
-    model.to(torch_device, memory_format=torch.channels_last)
-
-    def stream_of(dataset, rows):
-        if dataset.out_size != checkpoint["out_size"]:
-            raise DatasetError(f"--data {dataset.root}: {dataset.out_size} px crops but the run was "
-                               f"trained on {checkpoint['out_size']} px; give a dataset of that size.")
-        return BlockShuffleStream(dataset, rows, config.batch_size, shuffle=False,
-                                  block_rows=config.block_rows, window_batches=config.window_batches)
-
     train_data = open_dataset(config.data)
-    _, val_rows = split_rows(train_data, load_split(run))
-    if len(val_rows) == 0:
+    rows = split_sides(train_data, load_split(run))
+    if len(rows["val"]) == 0:
         raise DatasetError(f"{run}/split.json: no validation rows in {config.data}; the split does "
                            "not match the dataset.")
-    val_labels, val_logits = predict(model, stream_of(train_data, val_rows), norm, torch_device, workers)
-    temperature = fit_temperature(val_labels, val_logits)
-    if data is None:
-        labels, logits, source = val_labels, val_logits, f"validation side of {config.data}"
-        fitted_on = "these same rows (optimistic; see calibrated_held_out)"
-    else:
-        other = open_dataset(data)
-        labels, logits = predict(model, stream_of(other, np.arange(len(other))), norm,
-                                 torch_device, workers)
-        source = f"every row of {other.root}"
-        fitted_on = f"the run's validation side of {config.data}"
-    raw, scaled = probabilities(logits), probabilities(logits, temperature)
-    report = {"run": str(run), "data": source, "checkpoint_step": checkpoint["step"],
-              **summarise(labels, raw, margins(logits)), "temperature": temperature,
-              "calibrated": {**{k: v for k, v in summarise(labels, scaled).items()
-                                if k in CALIBRATED_KEYS}, "fitted_on": fitted_on},
-              "reliability": {k: np.asarray(v).tolist() for k, v in reliability(labels, raw).items()
-                              if k != "ece"}}
-    if data is None:
-        report["calibrated_held_out"] = cross_fitted_calibration(labels, logits)
+    if data is None and len(rows[side]) == 0:
+        raise DatasetError(f"{run}/split.json: no {SIDES[side]} rows (a run split in two, by an "
+                           "older graspforge or with --test-fraction 0); use --side val.")
+    other = open_dataset(data) if data is not None else None
+    reports = {}
+    for name, file in (("best", "best.pt"), ("final", "last.pt")):
+        if name == "final" and not (run / file).is_file():
+            continue  # a run folder copied without its training state
+        model, checkpoint = load_network(run / file, torch_device)
+        norm = checkpoint.get("norm") or load_normalisation(run)
+
+        def logits_of(dataset, rows):
+            if dataset.out_size != checkpoint["out_size"]:
+                raise DatasetError(f"--data {dataset.root}: {dataset.out_size} px crops but the run "
+                                   f"was trained on {checkpoint['out_size']} px; give a dataset of "
+                                   "that size.")
+            stream = BlockShuffleStream(dataset, rows, config.batch_size, shuffle=False,
+                                        block_rows=config.block_rows,
+                                        window_batches=config.window_batches)
+            return predict(model, stream, norm, torch_device, workers)
+
+        val_labels, val_logits = logits_of(train_data, rows["val"])
+        temperature = fit_temperature(val_labels, val_logits)  # on validation, never the scored rows
+        if other is not None:
+            labels, logits = logits_of(other, np.arange(len(other)))
+            source, fitted_on = f"every row of {other.root}", f"the run's validation side of {config.data}"
+        elif side == "val":
+            labels, logits, source = val_labels, val_logits, f"validation side of {config.data}"
+            fitted_on = "these same rows (optimistic; see calibrated_held_out)"
+        else:
+            labels, logits = logits_of(train_data, rows["test"])
+            source, fitted_on = f"test side of {config.data}", f"the validation side of {config.data}"
+        reports[name] = scored(labels, logits, temperature, fitted_on, held_out=other is None and side == "val")
+        reports[name].update(data=source, checkpoint_step=checkpoint["step"])
+        if name == "best":
+            best_labels, best_logits, best_t = labels, logits, temperature
+    report = {"run": str(run), "side": "data" if other is not None else side, **reports["best"]}
+    if "final" in reports:
+        report["final"] = {k: v for k, v in reports["final"].items() if k != "reliability"}
     write_text_atomic(run / "eval.json", json.dumps(report, indent=2, default=float))
     if plots:
         from train.plots import write_plots
 
-        write_plots(run, labels, raw, scaled, temperature)
+        write_plots(run, best_labels, probabilities(best_logits), probabilities(best_logits, best_t),
+                    best_t)
+    return report
+
+
+def scored(labels: np.ndarray, logits: np.ndarray, temperature: float, fitted_on: str,
+           held_out: bool) -> dict:
+    """summarise()'s raw metrics of logits (N, 2), the temperature and the temperature-scaled
+    loss, ECE and accuracy (`calibrated`), the reliability bins, and with `held_out` the 2-fold
+    cross-fitted calibration (`calibrated_held_out`)."""
+    raw, scaled = probabilities(logits), probabilities(logits, temperature)
+    report = {**summarise(labels, raw, margins(logits)), "temperature": temperature,
+              "calibrated": {**{k: v for k, v in summarise(labels, scaled).items()
+                                if k in CALIBRATED_KEYS}, "fitted_on": fitted_on},
+              "reliability": {k: np.asarray(v).tolist() for k, v in reliability(labels, raw).items()
+                              if k != "ece"}}
+    if held_out:
+        report["calibrated_held_out"] = cross_fitted_calibration(labels, logits)
     return report

@@ -44,7 +44,7 @@ from datagen.atomic import atomic_write, write_json_atomic, write_text_atomic
 from datagen.config import ConfigError
 from datagen.shards import DatasetError
 from train.augment import augment
-from train.checkpoint import load_checkpoint, pick_device, save_checkpoint
+from train.checkpoint import load_checkpoint, model_checkpoint, pick_device, save_checkpoint
 from train.config import TrainConfig
 from train.data import Dataset, open_dataset
 from train.loader import BlockShuffleStream, make_loader
@@ -52,6 +52,7 @@ from train.metrics import margins, probabilities, summarise
 from train.models import build_model
 from train.normalisation import (compute_normalisation, load_normalisation, network_inputs,
                                  save_normalisation)
+from train.recipes import initialise
 from train.split import check_same_dataset, load_split, make_split, save_split, split_rows
 
 LOG_FIELDS = ("step", "epoch", "phase", "loss", "accuracy", "lr", "samples_per_s",
@@ -131,6 +132,7 @@ class Run:
 def open_run(config: TrainConfig, resume: bool) -> Run:
     from tqdm import tqdm
 
+    config = dataclasses.replace(config, data=str(Path(config.data).resolve()))  # eval from anywhere
     rank, world, local_rank = _distributed(config.device)
     device = pick_device(config.device, local_rank)
     folder = Path(config.out)
@@ -159,7 +161,7 @@ def open_run(config: TrainConfig, resume: bool) -> Run:
                            "or use more data.")
     model = init_model(config, dataset.out_size, float(dataset.labels[train_rows].mean()), device)
     model, net = _parallel(model, device, world, local_rank)
-    optimizer, scheduler = make_optimizer(config, model)
+    optimizer, scheduler = make_optimizer(config, model, len(train_stream))
     run = Run(config, folder, rank, world, device, dataset, norm, train_stream, val_stream,
               total_steps=config.steps or config.epochs * len(train_stream),
               eval_every=config.eval_every or len(train_stream), model=model, net=net,
@@ -249,7 +251,7 @@ def validate_and_checkpoint(run: Run, epoch: int, validating: bool) -> None:
                           "(collapse); see docs/training.md, class imbalance.")
         if final["accuracy"] > run.best["accuracy"]:
             run.best = {**final, "step": run.step}
-            save_checkpoint(run.folder / "best.pt", _checkpoint_state(run))
+            save_checkpoint(run.folder / "best.pt", _model_state(run))
         _write_metrics(run)
     run.log_file.flush()
     save_checkpoint(run.folder / "last.pt", _checkpoint_state(run))
@@ -261,6 +263,13 @@ def _checkpoint_state(run: Run) -> dict:
             "best": run.best, "log_sums": run.log_sums.cpu(), "arch": run.config.arch,
             "out_size": run.dataset.out_size, "gqcnn2_second_pool": run.config.gqcnn2_second_pool,
             "config": run.config.to_dict()}
+
+
+def _model_state(run: Run) -> dict:
+    """best.pt: what inference needs, without optimizer state (train/checkpoint.py)."""
+    return model_checkpoint(run.model, run.config.arch, run.dataset.out_size,
+                            run.config.gqcnn2_second_pool, run.norm, run.config.to_dict(),
+                            run.step, run.best)
 
 
 def _mean_over_ranks(run: Run) -> torch.Tensor:
@@ -343,7 +352,7 @@ def prepare_data(config: TrainConfig, run: Path, resume: bool, write: bool, worl
         split = load_split(run)
         check_same_dataset(split, dataset, run)
     else:
-        split = make_split(dataset, config.split, config.train_fraction, config.seed)
+        split = make_split(dataset, config.split, config.val_fraction, config.test_fraction, config.seed)
     train_rows, val_rows = split_rows(dataset, split)
     where = f"--split {config.split} of {dataset.root}"
     if len(train_rows) == 0 or len(val_rows) == 0:
@@ -379,21 +388,34 @@ def init_model(config: TrainConfig, out_size: int, positive_rate: float,
     prior's log-odds (see the module docstring), on `device` in channels_last."""
     torch.manual_seed(config.seed)
     model = build_model(config.arch, out_size, config.gqcnn2_second_pool)
+    initialise(model, config.init)  # train/recipes.py: torch's, or gqcnn's He truncated normal
     with torch.no_grad():
         model.head.bias.copy_(torch.tensor([0.0, math.log(positive_rate / (1 - positive_rate))]))
     return model.to(device, memory_format=torch.channels_last)  # faster convolutions, CPU and GPU
 
 
-def make_optimizer(config: TrainConfig, model: torch.nn.Module):
+def make_optimizer(config: TrainConfig, model: torch.nn.Module, steps_per_epoch: int = 0):
     """(optimizer, scheduler): Adam or SGD with L2 weight decay added to the gradient, and the
-    lr multiplied by lr_decay every lr_decay_steps optimizer steps."""
+    lr multiplied by lr_decay every lr_decay_steps optimizer steps (every lr_decay_epochs x
+    `steps_per_epoch` steps, rounded, when lr_decay_epochs > 0)."""
     if config.optimizer == "adam":
         optimizer = torch.optim.Adam(model.parameters(), lr=config.resolved_lr(),
                                      weight_decay=config.weight_decay)
     else:
         optimizer = torch.optim.SGD(model.parameters(), lr=config.resolved_lr(),
                                     momentum=config.momentum, weight_decay=config.weight_decay)
-    return optimizer, torch.optim.lr_scheduler.StepLR(optimizer, config.lr_decay_steps, config.lr_decay)
+    return optimizer, torch.optim.lr_scheduler.StepLR(optimizer, decay_steps(config, steps_per_epoch),
+                                                      config.lr_decay)
+
+
+def decay_steps(config: TrainConfig, steps_per_epoch: int) -> int:
+    """Optimizer steps between lr decays: lr_decay_steps, or lr_decay_epochs of this process's
+    epochs (gqcnn counts its 0.66 epoch in samples; per rank that is the same share of steps)."""
+    if config.lr_decay_epochs <= 0:
+        return config.lr_decay_steps
+    if steps_per_epoch < 1:
+        raise ValueError("lr_decay_epochs needs the number of steps per epoch")
+    return max(1, round(config.lr_decay_epochs * steps_per_epoch))
 
 
 def augmentation_rng(seed: int, rank: int, step: int) -> np.random.Generator:

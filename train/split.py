@@ -1,10 +1,13 @@
-"""Train/validation splits: per datapoint (`image`, Dex-Net's image-wise benchmark split, also
-called `datapoint`), or by view (image_id), pose or object id.
+"""Train/validation/test splits: per datapoint (`image`, Dex-Net's image-wise benchmark split,
+also called `datapoint`), or by view (image_id), pose or object id.
 
-The distinct ids of the split's kind (row numbers for `image`) are shuffled with the seed and
-the first `train_fraction` of them go to training, so no id is on both sides. The split is
-written into the run as split.json, with the dataset's fingerprint, and read back on resume and
-eval, never recomputed; a resume on another dataset is refused.
+The distinct ids of the split's kind (row numbers for `image`) are shuffled with the seed and cut
+in three: `test_fraction` of them go to the test side, `val_fraction` to validation and the rest
+to training, so no id is on two sides. Validation picks the best checkpoint and fits the
+temperature; the test side is scored once, by `train eval`. The split is written into the run as
+split.json, with the dataset's fingerprint, and read back on resume and eval, never recomputed;
+a resume on another dataset is refused. A split.json of an older run has no test_ids: it reads
+as a two-way split with an empty test side.
 """
 
 from __future__ import annotations
@@ -19,35 +22,50 @@ from datagen.shards import DatasetError
 from train.data import ROW_SPLITS, SPLIT_ID_FIELDS, Dataset, fingerprint
 
 
-def split_ids(ids: np.ndarray, train_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Shuffle the distinct values of `ids` (N,) int and cut them into (train_ids, val_ids),
-    each sorted; both sides get at least one id. Raises DatasetError with fewer than 2 ids."""
+SIDES = ("train", "val", "test")
+
+
+def split_ids(ids: np.ndarray, val_fraction: float, test_fraction: float,
+              seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Shuffle the distinct values of `ids` (N,) int and cut them into (train_ids, val_ids,
+    test_ids), each sorted: round(fraction x count) ids to validation and test, the rest to
+    training. Training and validation get at least one id, the test side at least one unless
+    test_fraction is 0. Raises DatasetError with too few ids for that."""
     unique = np.unique(ids)
-    if len(unique) < 2:
-        raise DatasetError(f"only {len(unique)} distinct id(s) to split; a split needs at least 2.")
+    sides = 3 if test_fraction > 0 else 2
+    if len(unique) < sides:
+        raise DatasetError(f"only {len(unique)} distinct id(s) to split; a split in {sides} needs "
+                           f"at least {sides}.")
     shuffled = np.random.default_rng(seed).permutation(unique)
-    n_train = int(np.clip(round(train_fraction * len(unique)), 1, len(unique) - 1))
-    return np.sort(shuffled[:n_train]), np.sort(shuffled[n_train:])
+    n_test = 0 if sides == 2 else int(np.clip(round(test_fraction * len(unique)), 1, len(unique) - 2))
+    n_val = int(np.clip(round(val_fraction * len(unique)), 1, len(unique) - n_test - 1))
+    n_train = len(unique) - n_val - n_test
+    return (np.sort(shuffled[:n_train]), np.sort(shuffled[n_train:n_train + n_val]),
+            np.sort(shuffled[n_train + n_val:]))
 
 
-def make_split(dataset: Dataset, kind: str, train_fraction: float, seed: int) -> dict:
-    """The split of `dataset` of this kind: {"kind", "seed", "train_fraction", "id_field",
-    "fingerprint", "train_ids", "val_ids"} with ids as lists (row numbers for kind "image")."""
+def make_split(dataset: Dataset, kind: str, val_fraction: float, test_fraction: float,
+               seed: int) -> dict:
+    """The split of `dataset` of this kind: {"kind", "seed", "val_fraction", "test_fraction",
+    "train_fraction", "id_field", "fingerprint", "train_ids", "val_ids", "test_ids"} with ids as
+    lists (row numbers for kind "image")."""
     if kind in ROW_SPLITS:
         ids, id_field = np.arange(len(dataset)), "row"
     else:
         id_field = SPLIT_ID_FIELDS[kind]
         ids = dataset.ids[id_field]
     try:
-        train, val = split_ids(ids, train_fraction, seed)
+        train, val, test = split_ids(ids, val_fraction, test_fraction, seed)
     except DatasetError:
+        sides = 3 if test_fraction > 0 else 2
         raise DatasetError(
             f"--split {kind}: {dataset.root} has {len(np.unique(ids))} distinct {id_field} value(s) "
-            "and a split needs at least 2; use a larger dataset or another --split."
+            f"and a split in {sides} needs at least {sides}; use a larger dataset or another --split."
         ) from None
-    return {"kind": kind, "seed": seed, "train_fraction": train_fraction, "id_field": id_field,
-            "fingerprint": fingerprint(dataset), "train_ids": train.tolist(),
-            "val_ids": val.tolist()}
+    return {"kind": kind, "seed": seed, "val_fraction": val_fraction,
+            "test_fraction": test_fraction, "train_fraction": round(1 - val_fraction - test_fraction, 10),
+            "id_field": id_field, "fingerprint": fingerprint(dataset), "train_ids": train.tolist(),
+            "val_ids": val.tolist(), "test_ids": test.tolist()}
 
 
 def check_same_dataset(split: dict, dataset: Dataset, run: Path) -> None:
@@ -63,14 +81,20 @@ def check_same_dataset(split: dict, dataset: Dataset, run: Path) -> None:
 
 def split_rows(dataset: Dataset, split: dict) -> tuple[np.ndarray, np.ndarray]:
     """Global row numbers (train_rows, val_rows), each sorted int64, of `split` on `dataset`."""
+    sides = split_sides(dataset, split)
+    return sides["train"], sides["val"]
+
+
+def split_sides(dataset: Dataset, split: dict) -> dict[str, np.ndarray]:
+    """Global row numbers of each side, {"train", "val", "test"}: sorted int64 arrays; "test" is
+    empty for the two-way split.json of an older run."""
     if split["id_field"] == "row":
         ids = np.arange(len(dataset))
     else:
         ids = dataset.ids[split["id_field"]]
-    in_train = np.isin(ids, np.asarray(split["train_ids"], dtype=np.int64))
-    in_val = np.isin(ids, np.asarray(split["val_ids"], dtype=np.int64))
     rows = np.arange(len(dataset), dtype=np.int64)
-    return rows[in_train], rows[in_val]
+    return {side: rows[np.isin(ids, np.asarray(split.get(f"{side}_ids", []), dtype=np.int64))]
+            for side in SIDES}
 
 
 def save_split(split: dict, run: Path) -> None:
