@@ -72,12 +72,7 @@ def _fit(args: argparse.Namespace) -> int:
         if "data" not in given:
             raise ConfigError("train fit: --data is required; give a dataset folder.")
         config = load_config(args.config, {**given, "out": args.out})
-    metrics = fit(config, resume=args.resume)
-    if metrics:
-        final = metrics["final"]
-        print(f"{config.out}: step {metrics['step']}, validation accuracy {final['accuracy']:.4f}, "
-              f"AUC {final['auc']:.4f}, best {metrics['best']['accuracy']:.4f} at step "
-              f"{metrics['best'].get('step')}")
+    _print_fitted(config, fit(config, resume=args.resume))
     return 0
 
 
@@ -107,6 +102,14 @@ def _eval(args: argparse.Namespace) -> int:
               f"  ECE {final['ece']:.4f}  calibrated ECE {final['calibrated']['ece']:.4f}")
     print(f"  plots: calibration.png roc.png pr.png learning_curves.png in {report['run']}")
     return 0
+
+
+def _print_fitted(config, metrics: dict) -> None:
+    if metrics:
+        final = metrics["final"]
+        print(f"{config.out}: step {metrics['step']}, validation accuracy {final['accuracy']:.4f}, "
+              f"AUC {final['auc']:.4f}, best {metrics['best']['accuracy']:.4f} at step "
+              f"{metrics['best'].get('step')}")
 
 
 def _split_and_recipe_flags(fit: argparse.ArgumentParser) -> None:
@@ -163,7 +166,8 @@ def _fit_seeds(args: argparse.Namespace) -> int:
 
             template = read_run_config(out / f"seed-{started[0]}")
             given = {k: getattr(args, k) for k in RESUME_FLAGS if getattr(args, k) is not None}
-            fit(validate(dataclasses.replace(template, **given, seed=seed, out=str(folder))))
+            config = validate(dataclasses.replace(template, **given, seed=seed, out=str(folder)))
+            _print_fitted(config, fit(config))
             continue
         if args.resume:
             one.seed = None  # the seed is the run's own, in its config.json

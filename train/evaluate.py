@@ -77,18 +77,18 @@ def evaluate(run: str | Path, data: str | Path | None = None, device: str = "aut
         model, checkpoint = load_network(run / file, torch_device)
         norm = checkpoint.get("norm") or load_normalisation(run)
 
-        def logits_of(dataset, rows):
+        def logits_of(dataset, subset):
             if dataset.out_size != checkpoint["out_size"]:
                 raise DatasetError(f"--data {dataset.root}: {dataset.out_size} px crops but the run "
                                    f"was trained on {checkpoint['out_size']} px; give a dataset of "
                                    "that size.")
-            stream = BlockShuffleStream(dataset, rows, config.batch_size, shuffle=False,
+            stream = BlockShuffleStream(dataset, subset, config.batch_size, shuffle=False,
                                         block_rows=config.block_rows,
                                         window_batches=config.window_batches)
             return predict(model, stream, norm, torch_device, workers)
 
         val_labels, val_logits = logits_of(train_data, rows["val"])
-        temperature = fit_temperature(val_labels, val_logits)  # on validation, never the scored rows
+        temperature = fit_temperature(val_labels, val_logits)  # validation only, whatever is scored
         if other is not None:
             labels, logits = logits_of(other, np.arange(len(other)))
             source, fitted_on = f"every row of {other.root}", f"the run's validation side of {config.data}"
