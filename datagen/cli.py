@@ -1,4 +1,4 @@
-"""The `datagen` command: build, merge, stats, show, export (docs/cli.md)."""
+"""The `datagen` command: build, merge, stats, show, export, meshes (docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -55,6 +55,30 @@ def _parser() -> argparse.ArgumentParser:
     gshow.add_argument("--config", help="YAML build config whose gripper to draw")
     gshow.add_argument("--mesh", help="mesh to grasp (default: the bundled meshes/mug.obj)")
     gshow.add_argument("--out", required=True, help="PNG file to write")
+
+    meshes = sub.add_parser("meshes", help="fill a mesh folder: import pybullet/robosuite, synth")
+    meshes_sub = meshes.add_subparsers(dest="meshes_command", required=True)
+    mimport = meshes_sub.add_parser("import", help="copy the object meshes a package ships")
+    mimport.add_argument("source", choices=["pybullet", "robosuite"])
+    mimport.add_argument("--out", required=True, help="mesh folder to create or add to")
+    mimport.add_argument("--count", type=int, default=None, help="the first N objects only")
+    mimport.add_argument("--wheel", help="read this downloaded wheel instead of the installed "
+                                         "package or `pip download`")
+    mimport.add_argument("--quiet", action="store_true", help="no progress bar")
+    msynth = meshes_sub.add_parser("synth", help="procedural objects of controlled complexity")
+    msynth.add_argument("--count", type=int, required=True, help="number of objects")
+    msynth.add_argument("--out", required=True, help="mesh folder to create or add to")
+    msynth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    msynth.add_argument("--complexity", default="1..5", metavar="LOW..HIGH",
+                        help="complexity level or range of levels, 1 to 5 (default 1..5)")
+    msynth.add_argument("--config", help="YAML build config whose gripper sizes the objects")
+    msynth.add_argument("--quiet", action="store_true", help="no progress bar or table")
+
+    show_meshes = sub.add_parser("show-meshes", help="grid of a mesh folder's objects, with names")
+    show_meshes.add_argument("folder")
+    show_meshes.add_argument("--out", required=True, help="PNG file to write")
+    show_meshes.add_argument("--count", type=int, default=16, help="meshes drawn (default 16)")
+    show_meshes.add_argument("--config", help="YAML build config whose ingest to apply")
 
     export = sub.add_parser("export", help="write the dataset in another layout")
     export.add_argument("dataset")
@@ -170,6 +194,48 @@ def _gripper(args) -> int:
     return 0
 
 
+def _meshes(args) -> int:
+    if args.meshes_command == "import":
+        from .meshes.sources import import_meshes
+
+        _check_positive("--count", args.count)
+        result = import_meshes(args.source, args.out, count=args.count, wheel=args.wheel,
+                               progress=not args.quiet)
+        print(f"{args.out}: {result['written']} files written, {result['present']} already there "
+              f"({result['objects']} {result['source']} {result['version']} objects from the "
+              f"{result['from']}, {result['licence']} licence, see NOTICE)")
+        return 0
+    from .config import load_config
+    from .meshes.synth import FILL, parse_levels, synth_meshes
+
+    levels = parse_levels(args.complexity)
+    width = load_config(args.config).gripper.max_width
+    start = time.perf_counter()
+    records = synth_meshes(args.out, args.count, seed=args.seed, levels=levels,
+                           max_width=width, progress=not args.quiet)
+    if not args.quiet:
+        for level in levels:
+            scores = [r["complexity"] for r in records if r["level"] == level]
+            if scores:
+                print(f"level {level}: {len(scores)} objects, complexity {sum(scores) / len(scores):.2f}"
+                      f" bits (mean; {min(scores):.2f} to {max(scores):.2f})")
+    print(f"wrote {len(records)} objects to {args.out} in {time.perf_counter() - start:.1f} s "
+          f"(smallest extent {FILL * width * 1000:.0f} mm for a {width * 1000:.0f} mm gripper)")
+    return 0
+
+
+def _show_meshes(args) -> int:
+    from .config import load_config
+    from .meshes.show import show_meshes
+
+    _check_positive("--count", args.count)
+    result = show_meshes(args.folder, args.out, count=args.count,
+                         config=load_config(args.config).ingest)
+    print(f"wrote {result['path']} ({result['shown']} meshes, {result['rejected']} of them "
+          "skipped by ingest)")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     from .build import BuildError
     from .config import ConfigError
@@ -177,7 +243,8 @@ def main(argv: list[str] | None = None) -> int:
 
     args = _parser().parse_args(argv)
     handlers = {"build": _build, "merge": _merge, "stats": _stats, "show": _show,
-                "export": _export, "gripper": _gripper}
+                "export": _export, "gripper": _gripper,
+                "meshes": _meshes, "show-meshes": _show_meshes}
     try:
         return handlers[args.command](args)
     except (BuildError, ConfigError, DatasetError) as exc:
