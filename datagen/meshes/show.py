@@ -87,10 +87,12 @@ def show_meshes(folder: str | Path, out_png: str | Path, count: int = 16,
         ax.set_title(title, fontsize=6)
     for ax in axes.flat:
         ax.set_axis_off()
-    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=1 - 0.35 / (rows * inches * 1.1),
+    height = rows * inches * 1.1
+    # Room at the top (inches) for the figure title above the first row's two-line titles.
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=1 - 0.55 / height,
                         wspace=0.05, hspace=0.3)
     fig.suptitle(f"{len(chosen)} of {len(paths)} meshes in {Path(folder).name} (build scale; "
-                 "complexity in bits)", fontsize=8)
+                 "complexity in bits)", fontsize=8, y=1 - 0.05 / height, va="top")
     out_png = Path(out_png)
     with atomic_write(out_png) as tmp:
         fig.savefig(tmp, dpi=100, format="png")

@@ -140,8 +140,8 @@ def _at(root, path: str):
 
 
 # pybullet_data's everyday objects (not robots, planes or terrain), under the names meshes/ uses.
-# Left out: toys/concave_box.obj, a 2 mm-thin-walled tray that Dex-Net's scale rule (smallest
-# extent to 4 cm) makes 40 cm wide.
+# Left out: toys/concave_box.obj, an open box ten times wider than high, which Dex-Net's scale
+# rule (smallest extent to 4 cm) makes 40 cm wide.
 PYBULLET_HOUSEHOLD = {
     "duck.obj": "duck_vhacd.obj",
     "bunny.obj": "bunny.obj",

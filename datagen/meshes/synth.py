@@ -10,7 +10,7 @@ opening, the direction a parallel jaw closes on it.
 
 `complexity_score` measures the result: the Shannon entropy (bits) of the distribution of
 integrated Gaussian curvature (the angular deficit of the vertices) in balls around points
-sampled evenly on the surface. A sphere has one value everywhere (0 bits); a box has flat faces
+sampled uniformly by area. A sphere has one value everywhere (0 bits); a box has flat faces
 and eight corners (little); a bumpy, many-part object spreads over the whole range.
 """
 
@@ -75,7 +75,7 @@ def _from_trimesh(mesh: trimesh.Trimesh):
 
 
 def _blob(rng: np.random.Generator, level: int):
-    """A superquadric, star-shaped about its centre, with 0 (level 1) to 24 radial bumps."""
+    """A superquadric, star-shaped about its centre, with 0 (level 1) to 32 radial bumps."""
     sphere = trimesh.creation.icosphere(subdivisions=4)
     d = sphere.vertices
     e1, e2 = rng.uniform(0.35, 1.2, 2)  # squareness along z and in the xy plane
@@ -99,7 +99,7 @@ def _convex_part(rng: np.random.Generator, thin: bool):
     from manifold3d import Manifold
 
     semi = rng.uniform(0.25, 0.55, 3)
-    if thin:  # a plate or fin: one axis a fifth to a tenth of the others
+    if thin:  # a plate or fin: one semi-axis about a tenth of the others
         semi[rng.integers(3)] = rng.uniform(0.04, 0.08)
     points = rng.normal(size=(int(rng.integers(10, 24)), 3))
     points /= np.linalg.norm(points, axis=1, keepdims=True)
@@ -112,13 +112,15 @@ def _parts(rng: np.random.Generator, level: int):
     from manifold3d import Manifold, OpType
 
     count = 2 * level - 1 + int(rng.integers(0, 2))
-    parts, vertices = [], [np.zeros((1, 3))]
+    parts, placed = [], []  # placed: (centre, hull vertices) of each part
     for _ in range(count):
-        anchor = vertices[int(rng.integers(len(vertices)))]
-        centre = 0.7 * anchor[int(rng.integers(len(anchor)))]
+        centre = np.zeros(3)
+        if placed:  # 70% of the way from an earlier part's centre to one of its corners
+            anchor, corners = placed[int(rng.integers(len(placed)))]
+            centre = anchor + 0.7 * (corners[int(rng.integers(len(corners)))] - anchor)
         part = _convex_part(rng, thin=level >= 4 and rng.random() < 0.3).translate(centre)
         parts.append(part)
-        vertices.append(part.to_mesh().vert_properties[:, :3].astype(np.float64))
+        placed.append((centre, part.to_mesh().vert_properties[:, :3].astype(np.float64)))
     return Manifold.batch_boolean(parts, OpType.Add)
 
 
@@ -310,7 +312,7 @@ def synth_object(seed: int, index: int, level: int, max_width: float,
 
 # ---- complexity ---------------------------------------------------------------------------------
 
-SCORE_SAMPLES = 2000  # surface points, drawn evenly with a fixed seed
+SCORE_SAMPLES = 2000  # surface points, uniform by area, fixed seed
 SCORE_RADIUS = 0.2  # ball radius as a fraction of the radius of the sphere of equal area
 SCORE_BINS = np.linspace(-2.0, 2.0, 81)  # integrated Gaussian curvature, radians; outside: clipped
 
@@ -328,7 +330,7 @@ def complexity_score(mesh: trimesh.Trimesh) -> float:
     from scipy.spatial import cKDTree
 
     radius = SCORE_RADIUS * np.sqrt(mesh.area / (4 * np.pi))
-    points, _ = trimesh.sample.sample_surface_even(mesh, SCORE_SAMPLES, seed=0)
+    points, _ = trimesh.sample.sample_surface(mesh, SCORE_SAMPLES, seed=0)
     pairs = cKDTree(points).sparse_distance_matrix(cKDTree(mesh.vertices), radius,
                                                    output_type="coo_matrix")
     patch = np.bincount(pairs.row, weights=mesh.vertex_defects[pairs.col], minlength=len(points))
