@@ -1,9 +1,10 @@
 """Procedural objects: time to synthesise N, share watertight and read by the build's ingest,
 complexity score by level and by family.
 
-Run: .venv/bin/python benchmarks/bench_synth.py [--count 100] [--seed 0]
+Run: .venv/bin/python benchmarks/bench_synth.py [--count 100] [--seed 0] [--compare DIR]
 Writes the objects to a temporary folder (removed afterwards) exactly as
-`datagen meshes synth --count N --seed S` does, then reloads every file.
+`datagen meshes synth --count N --seed S` does, then reloads every file. --compare DIR also
+scores up to 100 meshes spread over DIR (after ingest), e.g. an imported pybullet folder.
 """
 
 from __future__ import annotations
@@ -18,14 +19,16 @@ import numpy as np
 import trimesh
 
 from datagen.config import IngestConfig
-from datagen.ingest import MeshRejected, prepare_mesh
-from datagen.meshes.synth import synth_meshes
+from datagen.ingest import MeshRejected, list_meshes, prepare_mesh
+from datagen.meshes.show import pick
+from datagen.meshes.synth import complexity_score, synth_meshes
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--count", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--compare", help="mesh folder to score beside the synthetic objects")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
@@ -60,6 +63,16 @@ def main() -> None:
     for family, scores in sorted(by_family.items()):
         cells = " ".join(f"{np.mean(scores[lv]):5.2f}" if scores[lv] else "    -" for lv in levels)
         print(f"  {family:<10s}                  {cells}")
+    if args.compare:
+        scores = []
+        for path in pick(list_meshes(args.compare), 100):
+            try:
+                scores.append(complexity_score(prepare_mesh(path, IngestConfig()).mesh))
+            except MeshRejected:
+                pass
+        q = np.percentile(scores, [5, 50, 95])
+        print(f"{args.compare}: {len(scores)} meshes, complexity median {q[1]:.2f}, 5% {q[0]:.2f}, "
+              f"95% {q[2]:.2f} bits")
 
 
 if __name__ == "__main__":
