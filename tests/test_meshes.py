@@ -118,6 +118,8 @@ def test_synth_refuses_to_overwrite_other_content(tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir()) == [name]  # nothing else written
     assert main(["meshes", "synth", "--count", "2", "--out", str(out), "--complexity", "7"]) == 2
     assert "--complexity 7" in capsys.readouterr().err
+    assert main(["meshes", "synth", "--count", "2", "--out", str(out), "--seed", "-1"]) == 2
+    assert "--seed -1" in capsys.readouterr().err
 
 
 # ---- import ---------------------------------------------------------------------------------------

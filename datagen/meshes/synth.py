@@ -358,6 +358,8 @@ def synth_meshes(out: str | Path, count: int, seed: int = 0, levels: tuple[int, 
 
     if count < 1:
         raise SynthError(f"--count {count}: give a positive number of objects.")
+    if seed < 0:
+        raise SynthError(f"--seed {seed}: give a seed of at least 0.")
     out = Path(out)
     records, files = [], {}
     for index in tqdm(range(count), unit="obj", desc="synth", disable=not progress):
