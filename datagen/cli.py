@@ -217,8 +217,9 @@ def _meshes(args) -> int:
         for level in levels:
             scores = [r["complexity"] for r in records if r["level"] == level]
             if scores:
-                print(f"level {level}: {len(scores)} objects, complexity {sum(scores) / len(scores):.2f}"
-                      f" bits (mean; {min(scores):.2f} to {max(scores):.2f})")
+                mean = sum(scores) / len(scores)
+                print(f"level {level}: {len(scores)} objects, complexity {mean:.2f} bits (mean; "
+                      f"{min(scores):.2f} to {max(scores):.2f})")
     print(f"wrote {len(records)} objects to {args.out} in {time.perf_counter() - start:.1f} s "
           f"(smallest extent {FILL * width * 1000:.0f} mm for a {width * 1000:.0f} mm gripper)")
     return 0

@@ -16,4 +16,5 @@ datagen meshes import pybullet --out "$out"
 datagen meshes import robosuite --out "$out"
 datagen meshes synth --count "$synth" --seed "$seed" --out "$out"
 datagen show-meshes "$out" --out "${out%/}.png" --count 36
-echo "$(ls "$out" | grep -vc NOTICE) meshes in $out; build with: datagen build --meshes $out --out data/big"
+echo "$(ls "$out" | grep -vc NOTICE) meshes in $out;" \
+  "build with: datagen build --meshes $out --out data/big"

@@ -122,7 +122,7 @@ def test_synth_refuses_to_overwrite_other_content(tmp_path, capsys):
     assert "--seed -1" in capsys.readouterr().err
 
 
-# ---- import ---------------------------------------------------------------------------------------
+# ---- import ------------------------------------------------------------------------------------
 
 def _two_cubes_obj() -> str:
     """Two unit cubes as two OBJ objects, the second shifted by 0.5 along x (union volume 1.5),
@@ -144,7 +144,7 @@ def _pybullet_files(licence: str = ZLIB) -> dict[str, bytes]:
         "pybullet_data/random_urdfs/000/000.obj": _two_cubes_obj().encode(),
         "pybullet_data/random_urdfs/000/000.mtl": b"newmtl blockmat\n",
         "pybullet_data/random_urdfs/001/001.obj": box.export(file_type="obj").encode(),
-        "pybullet-3.2.7.dist-info/METADATA": b"Metadata-Version: 2.1\nName: pybullet\nVersion: 3.2.7\n",
+        "pybullet-3.2.7.dist-info/METADATA": b"Name: pybullet\nVersion: 3.2.7\n",
         "pybullet-3.2.7.dist-info/LICENSE.txt": licence.encode(),
     }
 
@@ -276,7 +276,7 @@ def test_mesh_folder_refuses_a_file_as_out(tmp_path):
         synth_meshes(tmp_path / "file", 1, progress=False)
 
 
-# ---- show-meshes ----------------------------------------------------------------------------------
+# ---- show-meshes -------------------------------------------------------------------------------
 
 def test_show_meshes_grid_size(tmp_path, capsys):
     import matplotlib.image
@@ -284,14 +284,16 @@ def test_show_meshes_grid_size(tmp_path, capsys):
     folder = tmp_path / "meshes"
     folder.mkdir()
     for k in range(4):
-        (folder / f"box{k}.obj").write_bytes(obj_bytes(trimesh.creation.box((0.02, 0.03, 0.04 + k / 100))))
+        box = trimesh.creation.box((0.02, 0.03, 0.04 + k / 100))
+        (folder / f"box{k}.obj").write_bytes(obj_bytes(box))
     (folder / "zz_broken.obj").write_text("not a mesh\n")
     out = tmp_path / "grid.png"
     result = show_meshes(folder, out, count=5)
     assert (result["columns"], result["rows"], result["rejected"]) == (3, 2, 1)
     # 200 px per column, 220 px per row.
     assert matplotlib.image.imread(out).shape[:2] == (440, 600)
-    assert main(["show-meshes", str(folder), "--out", str(tmp_path / "two.png"), "--count", "2"]) == 0
-    assert matplotlib.image.imread(tmp_path / "two.png").shape[:2] == (220, 400)
+    two = tmp_path / "two.png"
+    assert main(["show-meshes", str(folder), "--out", str(two), "--count", "2"]) == 0
+    assert matplotlib.image.imread(two).shape[:2] == (220, 400)
     assert "2 meshes" in capsys.readouterr().out
     assert main(["show-meshes", str(tmp_path / "none"), "--out", str(out)]) == 2

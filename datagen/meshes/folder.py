@@ -16,7 +16,8 @@ from ..config import ConfigError
 
 NOTICE_HEAD = ("Mesh sources and licences\n"
                "=========================\n"
-               "Written by `datagen meshes import` and `datagen meshes synth`; one section per source.\n")
+               "Written by `datagen meshes import` and `datagen meshes synth`; one section per "
+               "source.\n")
 _SECTION = re.compile(r"^== (.+) ==$", re.M)
 _LISTED = re.compile(r"^  (\S+) <- (.+)$", re.M)
 

@@ -18,7 +18,7 @@ import sys
 import tempfile
 import xml.etree.ElementTree as ET
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -48,7 +48,6 @@ class Source:
     licence: str  # "zlib" | "MIT": what the dist-info licence text must be
     catalogue: Callable[[object], list[Entry]]  # package root -> objects, in output order
     pip_args: tuple[str, ...] = ()  # extra `pip download` flags
-    notes: list[str] = field(default_factory=list)
 
 
 # ---- licence texts --------------------------------------------------------------------------
