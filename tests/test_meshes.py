@@ -180,6 +180,17 @@ def test_import_from_a_wheel(tmp_path):
     assert (out / "NOTICE").read_text().count("random_001.obj <-") == 1
 
 
+def test_import_carries_a_licence_file_found_beside_a_mesh(tmp_path):
+    files = _pybullet_files()
+    files["pybullet_data/domino/domino.obj"] = files["pybullet_data/duck_vhacd.obj"]
+    files["pybullet_data/domino/license.txt"] = b"If you use the model, cite PyBullet.\n"
+    out = tmp_path / "out"
+    import_meshes("pybullet", out, wheel=_wheel(tmp_path / "p.whl", files), progress=False)
+    notice = (out / "NOTICE").read_text()
+    assert "pybullet_data/domino/, domino/license.txt says:\n    If you use the model" in notice
+    assert notice.count("says:") == 1  # the random_urdfs folders hold no licence file
+
+
 def test_import_count_and_shared_notice(tmp_path):
     wheel = _wheel(tmp_path / "p.whl", _pybullet_files())
     out = tmp_path / "out"

@@ -238,6 +238,20 @@ def robosuite_catalogue(root) -> list[Entry]:
     return entries
 
 
+def _local_licences(root, entries: list[Entry]) -> dict[str, tuple[str, str]]:
+    """{folder: (file name, text)} of licence files lying beside copied meshes in sub-folders
+    (pybullet's domino/license.txt asks for a citation), so NOTICE carries them too."""
+    found = {}
+    for folder in sorted({e.origin.rsplit("/", 1)[0] for e in entries if "/" in e.origin}):
+        if folder.startswith("random_urdfs/"):
+            continue  # 1,000 folders of one mesh each and no licence file
+        node = _at(root, folder)
+        for item in sorted(node.iterdir(), key=lambda p: p.name) if node.is_dir() else []:
+            if re.match(r"(LICEN[CS]E|COPYING)", item.name, re.I) and item.is_file():
+                found[folder] = (item.name, item.read_text())
+    return found
+
+
 SOURCES = {
     "pybullet": Source("pybullet", "pybullet", "pybullet_data", "3.2.7", "zlib", pybullet_catalogue,
                        # pybullet_data is the same in every wheel; pin one the index has.
@@ -280,6 +294,7 @@ def import_meshes(source_name: str, out: str | Path, count: int | None = None,
         files = {}
         for entry in tqdm(entries, unit="obj", desc=f"read {source.name}", disable=not progress):
             files[entry.name] = entry.build(root)
+        local = _local_licences(root, entries)
     todo = check_writable(out, files)
     out.mkdir(parents=True, exist_ok=True)
     for name in tqdm(sorted(todo), unit="file", desc="write", disable=not progress):
@@ -287,6 +302,10 @@ def import_meshes(source_name: str, out: str | Path, count: int | None = None,
     preamble = (f"source: {source.distribution} {version}, package {source.package}, read from "
                 f"the {where}\nlicence: {licence} (text from the package's dist-info, below)\n\n"
                 + "\n".join("    " + line for line in licence_text.strip().splitlines()))
+    for folder, text in local.items():
+        preamble += (f"\n\nbeside the files from {source.package}/{folder}/, "
+                     f"{folder}/{text[0]} says:\n"
+                     + "\n".join("    " + line for line in text[1].strip().splitlines()))
     update_notice(out, f"{source.distribution} {version} ({source.package}), {licence} licence",
                   preamble, {e.name: f"{source.package}/{e.origin}" for e in entries})
     return {"source": source.name, "version": version, "licence": licence, "from": where,
