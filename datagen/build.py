@@ -18,7 +18,6 @@ import os
 import platform
 import shutil
 import time
-from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
@@ -29,6 +28,7 @@ import numpy as np
 from . import __version__
 from .atomic import atomic_write
 from .config import BuildConfig, validate
+from .executors import ObjectJob, check_executor, open_executor, results_in_order
 from .ingest import MeshRejected, list_meshes, object_id_for, prepare_mesh
 from .manifest import Manifest, ObjectSummary, ShardEntry
 from .schema import FIELDS, MANIFEST_NAME, SCHEMA_VERSION, SHARD_DIR
@@ -201,7 +201,11 @@ def _staging_file(out: Path, index: int, object_id: int) -> Path:
 
 def _stage_object(path: str, config: BuildConfig, staging: str) -> None:
     """Worker: process one object and write its summary and rows to the staging file."""
-    summary, rows = object_datapoints(path, config)
+    _write_staged(staging, *object_datapoints(path, config))
+
+
+def _write_staged(staging: str | Path, summary: ObjectSummary,
+                  rows: dict[str, np.ndarray] | None) -> None:
     with atomic_write(staging) as tmp, h5py.File(tmp, "w") as f:
         f.attrs["summary"] = json.dumps(summary.to_dict())
         if rows is not None:
@@ -295,16 +299,21 @@ def check_part(part: tuple[int, int] | None, num_meshes: int | None = None) -> N
 
 def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
                   workers: int | None = None, progress: bool = True,
-                  part: tuple[int, int] | None = None) -> dict:
+                  part: tuple[int, int] | None = None, executor: str = "local",
+                  address: str | None = None) -> dict:
     """Build (or resume) the dataset in `out` from the meshes in `meshes_dir`; returns the manifest.
 
     part : (I, N) or None. With a part, only the meshes whose index in the (sorted,
     max_objects-limited) list is I modulo N are built; the manifest keeps the whole list in
     `meshes`, records `part`, and its `objects` and `cursor` count this part's meshes only.
+    executor : "local" (`workers` processes) or "ray" (Ray tasks on the cluster at `address`, or
+    on a Ray instance with `workers` CPUs started here): datagen/executors.py. The shards do not
+    depend on it.
     """
     from tqdm import tqdm
 
     validate(config)  # before anything in `out` is touched
+    check_executor(executor, address, workers)
     out = Path(out)
     meshes = list_meshes(meshes_dir)
     if config.max_objects:
@@ -355,21 +364,10 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
     writer = ShardWriter(out, config.shards.rows_per_shard, config.crops.out_size,
                          config.quality.label_threshold, config.shards.compression,
                          entries=manifest.shards, on_shard=record)
-    executor = ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
+    runner = open_executor(executor, config, out, workers, address)
+    jobs = [ObjectJob(meshes[i], staged[i]) for i in range(first, len(meshes))]
     try:
-        futures = {}
-        if executor is not None:
-            for i in range(first, len(meshes)):
-                if not staged[i].exists():
-                    futures[i] = executor.submit(
-                        _stage_object, str(meshes[i]), config, str(staged[i])
-                    )
-        for i in range(first, len(meshes)):
-            if i in futures:
-                futures[i].result()
-            elif not staged[i].exists():
-                _stage_object(str(meshes[i]), config, str(staged[i]))
-            summary, rows = _read_staged(staged[i])
+        for i, (summary, rows) in enumerate(results_in_order(runner, jobs), start=first):
             summaries.append(summary)
             consumed = i + 1
             if rows is not None:
@@ -385,8 +383,7 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
         writer.close()  # the remaining rows form the last, shorter shard
     finally:
         bar.close()
-        if executor is not None:
-            executor.shutdown(wait=True, cancel_futures=True)
+        runner.close()
 
     manifest.objects = summaries
     manifest.cursor = (len(meshes), 0)

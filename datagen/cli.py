@@ -30,6 +30,12 @@ def _parser() -> argparse.ArgumentParser:
     build.add_argument("--part", default=None, metavar="I/N",
                        help="build only the meshes whose index is I modulo N (one part of a "
                             "split build; join the parts with `datagen merge`)")
+    build.add_argument("--executor", choices=["local", "ray"], default="local",
+                       help="where objects are processed: local worker processes (default) or "
+                            "Ray tasks (pip install 'graspforge[ray]')")
+    build.add_argument("--address", default=None, metavar="HOST:PORT",
+                       help="with --executor ray: the Ray cluster to run on (default: start a "
+                            "Ray instance on this machine)")
     build.add_argument("--quiet", action="store_true", help="no progress bar or summary table")
 
     merge = sub.add_parser("merge", help="join the parts of a split build (--part) as one dataset")
@@ -108,7 +114,8 @@ def _build(args) -> int:
     start = time.perf_counter()
     try:
         manifest = build_dataset(args.meshes, args.out, config, workers=args.workers,
-                                 progress=not args.quiet, part=part)
+                                 progress=not args.quiet, part=part,
+                                 executor=args.executor, address=args.address)
     except KeyboardInterrupt:
         print(f"\ninterrupted: the shards written so far are kept in {args.out}; run the same "
               "command again to resume.", file=sys.stderr)

@@ -1,0 +1,316 @@
+"""Where `datagen build` runs its per-object work: local worker processes, or Ray tasks.
+
+The build hands an executor its objects in mesh order and reads each object's (summary, rows)
+back in the same order (`results_in_order`), with at most `executor.window` objects submitted
+and not yet read, so the driver holds one object's rows at a time and the staging folder stays
+small whatever the number of objects. An object's rows depend only on its mesh file, the config
+and the seed, never on the process or node that computed them, so the shards are byte-identical
+to a one-process build.
+
+Every finished object ends up as a staging file (`OUT/.staging/`) before its rows go into a
+shard, so a killed build, run again, reuses it. Local workers write it themselves. A Ray task
+writes it too when its node sees the output folder (a file system shared with the driver: the
+driver's token file is there), and the driver only reads it; on a node that does not see it the
+task returns the rows through Ray's object store, where they wait on the node that made them
+until the driver fetches them, one object at a time, and writes the staging file itself.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+
+from .manifest import ObjectSummary
+
+# A Ray task whose worker process or node dies is run again, up to this many times, on any node.
+# Errors raised by the pipeline itself are not retried: they would fail again the same way.
+RAY_MAX_RETRIES = 3
+# Objects submitted ahead per worker process or Ray CPU: enough that a worker never waits while
+# the driver writes a shard, few enough that finished objects do not pile up.
+WINDOW_PER_WORKER = 2
+
+Rows = dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class ObjectJob:
+    """One object of the build: its mesh file (the driver's path) and its staging file."""
+
+    mesh: Path
+    staging: Path
+
+
+def results_in_order(executor, jobs: Iterable[ObjectJob]) -> Iterator[tuple[ObjectSummary, Rows | None]]:
+    """(summary, rows or None) of each job, in the order of `jobs`.
+
+    A job whose staging file exists already (from an interrupted build) is read, not computed.
+    At most `executor.window` jobs are in flight: the next one is submitted as each is read.
+    """
+    from .build import _read_staged
+
+    jobs = iter(jobs)
+    pending: deque = deque()
+
+    def submit_next() -> None:
+        job = next(jobs, None)
+        if job is not None:
+            pending.append((job, None if job.staging.exists() else executor.submit(job)))
+
+    for _ in range(executor.window):
+        submit_next()
+    while pending:
+        job, handle = pending.popleft()
+        result = None if handle is None else executor.result(job, handle)
+        submit_next()
+        yield result if result is not None else _read_staged(job.staging)
+
+
+class LocalProcesses:
+    """Objects run in `workers` local processes (in the driver itself when workers == 1); each
+    writes its object's staging file."""
+
+    def __init__(self, config, workers: int):
+        self.config = config
+        self.window = WINDOW_PER_WORKER * workers
+        self.pool = ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
+
+    def submit(self, job: ObjectJob):
+        from .build import _stage_object
+
+        if self.pool is None:
+            return job  # computed in result(), in this process
+        return self.pool.submit(_stage_object, str(job.mesh), self.config, str(job.staging))
+
+    def result(self, job: ObjectJob, handle) -> None:
+        """Wait for the job; its rows are then in its staging file (returns None)."""
+        from .build import _stage_object
+
+        if self.pool is None:
+            _stage_object(str(job.mesh), self.config, str(job.staging))
+        else:
+            handle.result()
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _import_ray():
+    from .build import BuildError
+
+    try:
+        import ray
+    except ImportError:
+        raise BuildError("--executor ray needs Ray, which is not installed; run "
+                         "pip install 'graspforge[ray]' on the driver and on every node.") from None
+    return ray
+
+
+@cache
+def _software() -> dict:
+    """graspforge's version and those of the libraries the rows depend on (as in the manifest)."""
+    from . import __version__
+    from .build import _versions
+
+    return {"graspforge": __version__, **_versions()}
+
+
+def _ray_object(mesh_name: str, mesh_bytes: bytes, driver_path: str, config, staging: str,
+                token: str, software: dict) -> tuple[dict, Rows | None] | None:
+    """Ray task: one object from its mesh file's bytes (so the meshes need not be on the nodes).
+
+    Writes the staging file and returns None when this node sees the driver's output folder
+    (`token` exists); returns (summary as a dict, rows or None) otherwise.
+    """
+    from .build import BuildError, _write_staged, object_datapoints
+
+    here = _software()
+    different = {k: (v, here.get(k)) for k, v in software.items() if here.get(k) != v}
+    if different:
+        listed = ", ".join(f"{k} {mine} (driver {theirs})" for k, (theirs, mine) in different.items())
+        raise BuildError(f"the Ray node {socket.gethostname()} has {listed}; install the "
+                         "driver's versions on every node, or the rows would depend on the node.")
+    with tempfile.TemporaryDirectory(prefix="graspforge-mesh-") as folder:
+        path = Path(folder) / mesh_name  # same name: same suffix for trimesh, same object name
+        path.write_bytes(mesh_bytes)
+        summary, rows = object_datapoints(path, config)
+    summary.file = driver_path
+    if os.path.exists(token):
+        _write_staged(staging, summary, rows)
+        return None
+    return summary.to_dict(), rows
+
+
+class RayTasks:
+    """Objects run as Ray tasks, one CPU each, on the cluster at `address` (or on a Ray
+    instance started here with `workers` CPUs when address is None)."""
+
+    def __init__(self, config, out: Path, address: str | None, workers: int):
+        from .build import STAGING
+
+        ray = self.ray = _import_ray()
+        # The workers' output goes to the Ray logs of their node, not over the progress bar.
+        if address is None:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+        self.config = config
+        self.window = WINDOW_PER_WORKER * max(1, int(ray.cluster_resources().get("CPU", 1)))
+        self.task = ray.remote(num_cpus=1, max_retries=RAY_MAX_RETRIES,
+                               retry_exceptions=False)(_ray_object)
+        self.token = out / STAGING / f"shared-{uuid.uuid4().hex}"
+        self.token.write_text("a node that sees this file writes its staging files here\n")
+
+    def submit(self, job: ObjectJob):
+        return self.task.remote(job.mesh.name, job.mesh.read_bytes(), str(job.mesh),
+                                self.config, str(job.staging), str(self.token), _software())
+
+    def result(self, job: ObjectJob, handle) -> tuple[ObjectSummary, Rows | None] | None:
+        """The object's (summary, rows), or None when the task wrote its staging file."""
+        from .build import BuildError, _write_staged
+
+        ray = self.ray
+        try:
+            returned = ray.get(handle)
+        except ray.exceptions.RayTaskError as exc:
+            if isinstance(exc.cause, BuildError):
+                raise BuildError(str(exc.cause)) from None
+            raise
+        except ray.exceptions.RayError as exc:
+            raise BuildError(
+                f"{job.mesh.name} was lost with its Ray worker or node {RAY_MAX_RETRIES + 1} "
+                f"times ({type(exc).__name__}); check the cluster (ray status) and run the same "
+                "command again to resume."
+            ) from None
+        if returned is None:
+            return None
+        summary, rows = ObjectSummary.from_dict(returned[0]), returned[1]
+        _write_staged(job.staging, summary, rows)
+        return summary, rows
+
+    def close(self) -> None:
+        self.token.unlink(missing_ok=True)
+        self.ray.shutdown()
+
+
+def check_executor(kind: str, address: str | None, workers: int | None) -> None:
+    """Raise BuildError unless the executor flags fit together (and Ray is there for "ray")."""
+    from .build import BuildError
+
+    if kind not in ("local", "ray"):
+        raise BuildError(f"--executor {kind}: give local or ray.")
+    if kind == "local" and address is not None:
+        raise BuildError("--address is the Ray cluster to run on; give it with --executor ray.")
+    if kind == "ray":
+        _import_ray()
+        if address is not None and workers is not None:
+            raise BuildError("--workers is for a build on this machine; a Ray cluster (--address) "
+                             "runs one object per CPU of its nodes (ray start --num-cpus N).")
+
+
+def open_executor(kind: str, config, out: Path, workers: int, address: str | None = None):
+    """The executor for `datagen build --executor KIND` (checked by check_executor); the caller
+    closes it."""
+    if kind == "ray":
+        return RayTasks(config, out, address, workers)
+    return LocalProcesses(config, workers)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def local_ray_nodes(count: int = 2, cpus_per_node: int = 1,
+                    object_store_mb: int = 100) -> Iterator[tuple[str, list[subprocess.Popen]]]:
+    """A Ray cluster of `count` nodes on 127.0.0.1 (for tests and benchmarks); yields its
+    address and the `ray start --block` process of each node (head first).
+
+    Each node's processes form a process group of their own, in a temporary folder of their own;
+    both are removed when the block ends, also after an error, without touching other Ray
+    instances on the machine (which `ray stop` would).
+    """
+    temp_dir = tempfile.mkdtemp(prefix="gf-ray-", dir="/tmp")  # short: Ray's socket paths
+    port = _free_port()
+    address = f"127.0.0.1:{port}"
+    common = ["--num-cpus", str(cpus_per_node), "--object-store-memory",
+              str(object_store_mb * 2**20), "--disable-usage-stats", "--block",
+              "--node-ip-address", "127.0.0.1", "--temp-dir", temp_dir]
+    # Ray's token authentication: a token of this cluster's own, for its nodes and for the
+    # drivers started in the block (they inherit this process's environment).
+    saved = {name: os.environ.get(name) for name in ("RAY_AUTH_TOKEN", "RAY_USAGE_STATS_ENABLED")}
+    os.environ.update(RAY_AUTH_TOKEN=secrets.token_hex(32), RAY_USAGE_STATS_ENABLED="0")
+    ray_cli = [sys.executable, "-m", "ray.scripts.scripts", "start"]
+    nodes: list[subprocess.Popen] = []
+    try:
+        # Free ports for what would otherwise take a fixed one, which another Ray instance on
+        # the machine may hold.
+        head = ray_cli + ["--head", "--port", str(port), "--include-dashboard", "false",
+                          "--dashboard-port", str(_free_port()),
+                          "--ray-client-server-port", str(_free_port())]
+        for index in range(count):
+            command = (head if index == 0 else ray_cli + ["--address", address]) + common + [
+                "--dashboard-agent-listen-port", str(_free_port())]
+            nodes.append(subprocess.Popen(command, start_new_session=True,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+            _wait_for_nodes(address, len(nodes), nodes[-1])
+        yield address, nodes
+    finally:
+        for node in reversed(nodes):
+            _stop_group(node)
+        shutil.rmtree(temp_dir, ignore_errors=True)
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
+def _wait_for_nodes(address: str, count: int, starting: subprocess.Popen,
+                    timeout: float = 120.0) -> None:
+    """Block until the cluster at `address` has `count` live nodes."""
+    check = ("import ray, sys; ray.init(address=sys.argv[1], log_to_driver=False); "
+             "print('alive nodes:', sum(n['Alive'] for n in ray.nodes()))")
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if starting.poll() is not None:
+            raise RuntimeError(f"ray start exited with status {starting.returncode}")
+        done = subprocess.run([sys.executable, "-c", check, address], capture_output=True,
+                              text=True)
+        if done.returncode == 0 and int(done.stdout.split("alive nodes:")[-1].split()[0]) >= count:
+            return
+        time.sleep(1.0)
+    raise RuntimeError(f"the Ray cluster at {address} did not reach {count} nodes in {timeout} s")
+
+
+def _stop_group(node: subprocess.Popen, grace: float = 10.0) -> None:
+    """SIGTERM the node's process group (`ray start --block` then stops its processes), then
+    SIGKILL whatever of the group is left."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(node.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            node.wait(timeout=grace)
+        except subprocess.TimeoutExpired:
+            pass

@@ -1,0 +1,154 @@
+"""`datagen build --executor ray` on a two-node Ray cluster on this machine: the same shards
+(sha256) as a local build, rows through the object store, and a worker node lost mid-build."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datagen.build import build_dataset, object_datapoints
+from datagen.config import from_dict
+from datagen.schema import FIELDS
+from datagen.shards import file_sha256, read_manifest
+
+pytestmark = pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None,
+    reason="Ray is not installed (pip install 'graspforge[ray]')",
+)
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = {"render": {"images_per_pose": 3}, "grasps": {"target_num_grasps": 25},
+         "shards": {"rows_per_shard": 150}}
+# Enough objects that the build is still running when the worker node is killed.
+NODE_LOSS_MESHES = ("bread.stl", "can.stl", "domino.obj", "duck.obj", "jenga.obj", "lego.obj",
+                    "bunny.obj", "bottle.stl")
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """(address, [head node, worker node]) of a 1-CPU head and a 1-CPU worker on 127.0.0.1."""
+    from datagen.executors import local_ray_nodes
+
+    with local_ray_nodes(count=2, cpus_per_node=1, object_store_mb=100) as (address, nodes):
+        yield address, nodes
+
+
+def _shard_shas(folder: Path) -> list[str]:
+    """sha256 of every shard file as it is on disk (not as the manifest claims)."""
+    return [file_sha256(folder / entry["file"]) for entry in read_manifest(folder)["shards"]]
+
+
+def _local_build(meshes: Path, out: Path) -> Path:
+    build_dataset(meshes, out, from_dict(SMALL), workers=1, progress=False)
+    return out
+
+
+def test_ray_build_has_the_local_shards(cluster, meshes, tmp_path):
+    from datagen.cli import main
+
+    address, _ = cluster
+    local = _local_build(meshes, tmp_path / "local")
+    config = tmp_path / "small.yaml"
+    config.write_text(json.dumps(SMALL))
+    out = tmp_path / "ray"
+    assert main(["build", "--meshes", str(meshes), "--out", str(out), "--config", str(config),
+                 "--executor", "ray", "--address", address, "--quiet"]) == 0
+    shas = _shard_shas(out)
+    assert len(shas) > 1 and shas == _shard_shas(local)
+    ray_objects, local_objects = read_manifest(out)["objects"], read_manifest(local)["objects"]
+    assert [(o["file"], o["status"], o["datapoints"]) for o in ray_objects] == \
+        [(o["file"], o["status"], o["datapoints"]) for o in local_objects]
+    assert not (out / ".staging").exists()
+
+
+def test_rows_come_back_through_the_object_store(cluster, meshes, tmp_path):
+    """A task on a node that does not see the output folder returns its rows; the driver then
+    writes the staging file (so that a killed build keeps the object)."""
+    from datagen.executors import ObjectJob, RayTasks, results_in_order
+
+    address, _ = cluster
+    config = from_dict(SMALL)
+    out = tmp_path / "out"
+    (out / ".staging").mkdir(parents=True)
+    mesh = meshes / "jenga.obj"
+    runner = RayTasks(config, out, address, workers=None)
+    try:
+        runner.token.unlink()  # as on a node without the shared folder
+        job = ObjectJob(mesh, out / ".staging" / "object-000000.h5")
+        [(summary, rows)] = list(results_in_order(runner, [job]))
+    finally:
+        runner.close()
+    expected_summary, expected = object_datapoints(mesh, config)
+    assert summary.file == str(mesh) and summary.datapoints == expected_summary.datapoints > 0
+    for name in FIELDS:
+        np.testing.assert_array_equal(rows[name], expected[name], err_msg=name)
+    assert job.staging.exists()
+
+
+def _raylet_of(node: subprocess.Popen) -> int:
+    """The pid of the raylet in the process group of `node` (a `ray start --block`)."""
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            comm = Path(f"/proc/{entry}/comm").read_text().strip()
+            if comm == "raylet" and os.getpgid(int(entry)) == node.pid:
+                return int(entry)
+        except (OSError, ProcessLookupError):
+            continue
+    raise AssertionError("the worker node has no raylet")
+
+
+def _alive_nodes(address: str) -> int:
+    check = ("import ray, sys; ray.init(address=sys.argv[1], log_to_driver=False); "
+             "print('alive nodes:', sum(n['Alive'] for n in ray.nodes()))")
+    done = subprocess.run([sys.executable, "-c", check, address], capture_output=True, text=True,
+                          check=True)
+    return int(done.stdout.split("alive nodes:")[-1].split()[0])
+
+
+def test_lost_worker_node_costs_only_its_objects(cluster, tmp_path):
+    """Kill the worker node's raylet once the build has finished its first object: the tasks it
+    held are retried on the head, and the shards are those of a local build."""
+    address, nodes = cluster
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    for name in NODE_LOSS_MESHES:
+        (meshes / name).write_bytes((REPO / "meshes" / name).read_bytes())
+    local = _local_build(meshes, tmp_path / "local")
+
+    out = tmp_path / "ray"
+    config = tmp_path / "small.yaml"
+    config.write_text(json.dumps(SMALL))
+    command = [sys.executable, "-m", "datagen.cli", "build", "--meshes", str(meshes),
+               "--out", str(out), "--config", str(config), "--executor", "ray",
+               "--address", address, "--quiet"]
+    build = subprocess.Popen(command, cwd=REPO)
+    try:
+        deadline = time.time() + 300
+        while not list((out / ".staging").glob("object-*.h5")) and build.poll() is None:
+            assert time.time() < deadline, "no object finished"
+            time.sleep(0.05)
+        os.kill(_raylet_of(nodes[1]), signal.SIGKILL)
+        assert build.poll() is None, "the build ended before the node was lost"
+        assert build.wait(timeout=300) == 0
+    finally:
+        if build.poll() is None:
+            build.kill()
+    # The worker node is gone for good (once Ray's health checks have noticed).
+    deadline = time.time() + 90
+    while _alive_nodes(address) != 1:
+        assert time.time() < deadline, "the killed node is still listed as alive"
+        time.sleep(2)
+    manifest = read_manifest(out)
+    assert manifest["complete"] and manifest["totals"]["objects"] == len(NODE_LOSS_MESHES)
+    assert _shard_shas(out) == _shard_shas(local)
