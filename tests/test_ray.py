@@ -152,3 +152,12 @@ def test_lost_worker_node_costs_only_its_objects(cluster, tmp_path):
     manifest = read_manifest(out)
     assert manifest["complete"] and manifest["totals"]["objects"] == len(NODE_LOSS_MESHES)
     assert _shard_shas(out) == _shard_shas(local)
+
+
+def test_workers_are_refused_with_a_cluster_address():
+    from datagen.build import BuildError
+    from datagen.executors import check_executor
+
+    with pytest.raises(BuildError, match="--workers"):
+        check_executor("ray", "127.0.0.1:6379", 2)
+    check_executor("ray", None, 2)  # a Ray instance of 2 CPUs started here
