@@ -339,6 +339,7 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
     unwritten: list[list[int]] = []  # [object index, its rows, rows not yet in a shard], in order
     consumed = first  # objects before this one are read from staging
     produced = 0
+    runner = open_executor(executor, config, out, workers, address)  # before the bar: Ray logs
     started = time.perf_counter()
     bar = tqdm(total=len(meshes), initial=first, unit="obj", disable=not progress,
                desc="objects", dynamic_ncols=True)
@@ -364,7 +365,6 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
     writer = ShardWriter(out, config.shards.rows_per_shard, config.crops.out_size,
                          config.quality.label_threshold, config.shards.compression,
                          entries=manifest.shards, on_shard=record)
-    runner = open_executor(executor, config, out, workers, address)
     jobs = [ObjectJob(meshes[i], staged[i]) for i in range(first, len(meshes))]
     try:
         for i, (summary, rows) in enumerate(results_in_order(runner, jobs), start=first):

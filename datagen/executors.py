@@ -17,6 +17,7 @@ until the driver fetches them, one object at a time, and writes the staging file
 
 from __future__ import annotations
 
+import logging
 import os
 import secrets
 import shutil
@@ -125,11 +126,13 @@ def _import_ray():
 
 @cache
 def _software() -> dict:
-    """graspforge's version and those of the libraries the rows depend on (as in the manifest)."""
+    """graspforge's version and those of the libraries the rows depend on (as in the manifest;
+    not Python's, whose minor version Ray itself requires to be the same on every node)."""
     from . import __version__
     from .build import _versions
 
-    return {"graspforge": __version__, **_versions()}
+    libraries = {k: v for k, v in _versions().items() if k != "python"}
+    return {"graspforge": __version__, **libraries}
 
 
 def _ray_object(mesh_name: str, mesh_bytes: bytes, driver_path: str, config, staging: str,
@@ -167,10 +170,11 @@ class RayTasks:
 
         ray = self.ray = _import_ray()
         # The workers' output goes to the Ray logs of their node, not over the progress bar.
+        quiet = {"log_to_driver": False, "logging_level": logging.WARNING}
         if address is None:
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+            ray.init(num_cpus=workers, include_dashboard=False, **quiet)
         else:
-            ray.init(address=address, log_to_driver=False)
+            ray.init(address=address, **quiet)
         self.config = config
         self.window = WINDOW_PER_WORKER * max(1, int(ray.cluster_resources().get("CPU", 1)))
         self.task = ray.remote(num_cpus=1, max_retries=RAY_MAX_RETRIES,
@@ -223,6 +227,23 @@ def check_executor(kind: str, address: str | None, workers: int | None) -> None:
         if address is not None and workers is not None:
             raise BuildError("--workers is for a build on this machine; a Ray cluster (--address) "
                              "runs one object per CPU of its nodes (ray start --num-cpus N).")
+        if address is not None:
+            _check_reachable(address)
+
+
+def _check_reachable(address: str) -> None:
+    """Raise BuildError unless something listens at HOST:PORT (ray.init would wait for minutes)."""
+    from .build import BuildError
+
+    host, _, port = address.rpartition(":")
+    if not (host and port.isdigit()):
+        raise BuildError(f"--address {address}: give the head node's HOST:PORT, as printed by "
+                         "ray start --head (e.g. 10.0.0.1:6379).")
+    try:
+        socket.create_connection((host, int(port)), timeout=10).close()
+    except OSError as exc:
+        raise BuildError(f"--address {address}: no Ray head answers there ({exc.strerror or exc}); "
+                         "start one with ray start --head, or fix the address.") from None
 
 
 def open_executor(kind: str, config, out: Path, workers: int, address: str | None = None):
@@ -302,7 +323,7 @@ def _wait_for_nodes(address: str, count: int, starting: subprocess.Popen,
     raise RuntimeError(f"the Ray cluster at {address} did not reach {count} nodes in {timeout} s")
 
 
-def _stop_group(node: subprocess.Popen, grace: float = 10.0) -> None:
+def _stop_group(node: subprocess.Popen, grace: float = 5.0) -> None:
     """SIGTERM the node's process group (`ray start --block` then stops its processes), then
     SIGKILL whatever of the group is left."""
     for sig in (signal.SIGTERM, signal.SIGKILL):

@@ -26,10 +26,10 @@ if ! .venv/bin/python -c 'import torch' 2>/dev/null; then
   echo "setup: installing torch 2.13.0 (CPU)"
   $PIP install -q torch==2.13.0
 fi
-if ! .venv/bin/python -c 'import datagen, train, open3d, fcl, manifold3d, pytest' 2>/dev/null \
+if ! .venv/bin/python -c 'import datagen, train, open3d, fcl, manifold3d, pytest, ray' 2>/dev/null \
    || [ pyproject.toml -nt .venv/.graspforge-installed ]; then
   echo "setup: installing graspforge and its dependencies"
-  $PIP install -q -e ".[test]"
+  $PIP install -q -e ".[test,ray]"  # ray: tests/test_ray.py (about 10 s and 250 MB more)
   touch .venv/.graspforge-installed
 fi
 .venv/bin/python -c 'import open3d' >/dev/null

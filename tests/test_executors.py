@@ -70,3 +70,13 @@ def test_executor_flags_that_do_not_fit():
     with pytest.raises(BuildError, match="--executor threads"):
         check_executor("threads", None, None)
     check_executor("local", None, 2)
+
+
+def test_a_node_with_other_library_versions_is_refused(meshes, tmp_path):
+    from datagen.executors import _ray_object, _software
+
+    driver = {**_software(), "numpy": "0.0.1"}
+    with pytest.raises(BuildError, match=r"numpy .* \(driver 0\.0\.1\)"):
+        _ray_object("jenga.obj", (meshes / "jenga.obj").read_bytes(), str(meshes / "jenga.obj"),
+                    from_dict({}), str(tmp_path / "staged.h5"), str(tmp_path / "token"), driver)
+    assert not (tmp_path / "staged.h5").exists()

@@ -7,6 +7,7 @@ import importlib.util
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -161,3 +162,8 @@ def test_workers_are_refused_with_a_cluster_address():
     with pytest.raises(BuildError, match="--workers"):
         check_executor("ray", "127.0.0.1:6379", 2)
     check_executor("ray", None, 2)  # a Ray instance of 2 CPUs started here
+    with socket.socket() as s:  # a port nothing listens on once it is closed
+        s.bind(("127.0.0.1", 0))
+        closed = s.getsockname()[1]
+    with pytest.raises(BuildError, match="no Ray head answers"):
+        check_executor("ray", f"127.0.0.1:{closed}", None)
