@@ -7,16 +7,24 @@ CPU seconds summed over objects, and the peak memory of the main process and of 
 that a growing dataset can be seen to keep memory flat.
 
     python benchmarks/bench_build.py [--objects 12] [--workers 2] [--images-per-pose 50]
-        [--config FILE.yaml]
+        [--config FILE.yaml] [--executor local|ray] [--ray-nodes 2 | --address HOST:PORT]
+
+With `--executor ray` the objects run as Ray tasks: on the cluster at `--address`, or on
+`--ray-nodes` one-CPU Ray nodes started on this machine for the run (the default, 2 nodes).
+Worker memory is then sampled (from /proc, every 0.2 s) over the Ray worker processes, whose peak
+RUSAGE_CHILDREN does not see.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import shutil
 import tempfile
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from datagen.build import build_dataset
@@ -33,23 +41,91 @@ def main() -> None:
     parser.add_argument("--images-per-pose", type=int, default=50)
     parser.add_argument("--keep", help="keep the dataset in this folder instead of a temp dir")
     parser.add_argument("--config", help="YAML build config (as datagen build --config)")
+    parser.add_argument("--executor", choices=["local", "ray"], default="local")
+    parser.add_argument("--address", help="with --executor ray: an existing Ray cluster")
+    parser.add_argument("--ray-nodes", type=int, default=2,
+                        help="with --executor ray and no --address: one-CPU nodes to start here")
     args = parser.parse_args()
+    if args.executor == "ray":
+        with _ray_cluster(args) as (address, groups), _PeakRSS(groups) as ray_workers:
+            run(args, address, ray_workers)
+    else:
+        run(args)
+
+
+@contextmanager
+def _ray_cluster(args):
+    """(address, process groups of the nodes started here, or None for --address)."""
+    if args.address:
+        yield args.address, None
+        return
+    from datagen.executors import local_ray_nodes
+
+    with local_ray_nodes(count=args.ray_nodes, cpus_per_node=1) as (address, nodes):
+        yield address, {node.pid for node in nodes}
+
+
+class _PeakRSS:
+    """Largest resident set of a Ray worker process (named ray::IDLE, or ray::_ray_object while
+    it runs an object; Linux truncates names to 15 characters) of the nodes whose process groups
+    are `groups` (None: any), sampled from /proc in a thread."""
+
+    def __init__(self, groups: set[int] | None, every: float = 0.2):
+        self.groups, self.every, self.peak = groups, every, 0
+        self._stop = threading.Event()
+
+    def _worker_rss(self, pid: int) -> int:
+        """Resident bytes of `pid` if it is a Ray worker of ours, else 0."""
+        try:
+            name = Path(f"/proc/{pid}/comm").read_text().strip()
+            if not (name == "ray::IDLE" or name.startswith("ray::_ray_obj")):
+                return 0
+            # A worker has a process group of its own; its parent, the raylet, is in its node's.
+            parent = int(Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[1])
+            if self.groups is not None and os.getpgid(parent) not in self.groups:
+                return 0
+            return int(Path(f"/proc/{pid}/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+        except (OSError, ProcessLookupError):
+            return 0  # the process ended meanwhile
+
+    def __enter__(self):
+        def sample():
+            while not self._stop.wait(self.every):
+                pids = [int(entry) for entry in os.listdir("/proc") if entry.isdigit()]
+                self.peak = max([self.peak] + [self._worker_rss(pid) for pid in pids])
+
+        self._thread = threading.Thread(target=sample, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
+def run(args, address: str | None = None, ray_workers: _PeakRSS | None = None) -> None:
 
     config = load_config(args.config, {"max_objects": args.objects,
                                        "render": {"images_per_pose": args.images_per_pose}})
     out = Path(args.keep) if args.keep else Path(tempfile.mkdtemp()) / "data"
     start = time.perf_counter()
-    manifest = build_dataset(args.meshes, out, config, workers=args.workers, progress=False)
+    manifest = build_dataset(args.meshes, out, config, progress=False,
+                             workers=None if address else args.workers,
+                             executor=args.executor, address=address)
     wall = time.perf_counter() - start
     totals = manifest["totals"]
     stages = totals["stage_seconds"]
     cpu = sum(stages.values())
     main_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    worker_rss = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    worker_rss = (ray_workers.peak / 2**20 if ray_workers is not None else
+                  resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)
     size = sum(f.stat().st_size for f in (out / "shards").glob("*.h5")) / 2**20
 
     print(f"objects: {totals['objects']} with data, {totals['objects_skipped']} skipped "
-          f"(first {args.objects} bundled meshes), workers: {args.workers}")
+          f"(first {args.objects} bundled meshes), "
+          + (f"Ray at {address} ({args.ray_nodes} local one-CPU nodes)"
+             if address and not args.address else f"Ray at {address}" if address
+             else f"workers: {args.workers}"))
     q = config.quality
     sampling = (f"{q.num_samples} robust samples" if q.sampling == "fixed" else
                 f"sequential robust labels ({q.min_samples} to {q.max_samples} samples, "
@@ -64,7 +140,8 @@ def main() -> None:
     print("stage CPU seconds (summed over objects):")
     for stage, seconds in stages.items():
         print(f"  {stage:<10} {seconds:8.2f} s  {100 * seconds / cpu:5.1f}%")
-    print(f"peak RSS: main {main_rss:.0f} MiB, largest worker {worker_rss:.0f} MiB")
+    print(f"peak RSS: main {main_rss:.0f} MiB, largest "
+          f"{'Ray worker' if ray_workers is not None else 'worker'} {worker_rss:.0f} MiB")
     if not args.keep:
         shutil.rmtree(out.parent, ignore_errors=True)
 

@@ -171,9 +171,10 @@ class RayTasks:
         ray = self.ray = _import_ray()
         # The workers' output goes to the Ray logs of their node, not over the progress bar.
         quiet = {"log_to_driver": False, "logging_level": logging.WARNING}
-        if address is None:
+        self.owns_ray = not ray.is_initialized()  # else: the caller's Ray connection, kept open
+        if self.owns_ray and address is None:
             ray.init(num_cpus=workers, include_dashboard=False, **quiet)
-        else:
+        elif self.owns_ray:
             ray.init(address=address, **quiet)
         self.config = config
         self.window = WINDOW_PER_WORKER * max(1, int(ray.cluster_resources().get("CPU", 1)))
@@ -211,7 +212,8 @@ class RayTasks:
 
     def close(self) -> None:
         self.token.unlink(missing_ok=True)
-        self.ray.shutdown()
+        if self.owns_ray:
+            self.ray.shutdown()
 
 
 def check_executor(kind: str, address: str | None, workers: int | None) -> None:
