@@ -8,6 +8,7 @@ that a growing dataset can be seen to keep memory flat.
 
     python benchmarks/bench_build.py [--objects 12] [--workers 2] [--images-per-pose 50]
         [--config FILE.yaml] [--executor local|ray] [--ray-nodes 2 | --address HOST:PORT]
+        [--worker-sessions]
 
 With `--executor ray` the objects run as Ray tasks: on the cluster at `--address`, or on
 `--ray-nodes` one-CPU Ray nodes started on this machine for the run (the default, 2 nodes).
@@ -24,9 +25,12 @@ import shutil
 import tempfile
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
 
+from datagen import executors
 from datagen.build import build_dataset
 from datagen.config import load_config
 
@@ -45,7 +49,14 @@ def main() -> None:
     parser.add_argument("--address", help="with --executor ray: an existing Ray cluster")
     parser.add_argument("--ray-nodes", type=int, default=2,
                         help="with --executor ray and no --address: one-CPU nodes to start here")
+    parser.add_argument("--worker-sessions", action="store_true",
+                        help="start each local worker in a session of its own, as Ray's are")
     args = parser.parse_args()
+    if args.worker_sessions:
+        # With the kernel's autogroup scheduling (sched_autogroup_enabled) a busy machine shares
+        # its CPUs equally between sessions, not processes: Ray's workers, each in a session of
+        # its own, then get more CPU than local workers sharing the build's session.
+        executors.ProcessPoolExecutor = partial(ProcessPoolExecutor, initializer=os.setsid)
     if args.executor == "ray":
         with _ray_cluster(args) as (address, groups), _PeakRSS(groups) as ray_workers:
             run(args, address, ray_workers)

@@ -155,6 +155,8 @@ def _ray_object(mesh_name: str, mesh_bytes: bytes, driver_path: str, config, sta
         path.write_bytes(mesh_bytes)
         summary, rows = object_datapoints(path, config)
     summary.file = driver_path
+    if summary.reason:  # a reader's error message may quote the path it read
+        summary.reason = summary.reason.replace(str(path), driver_path)
     if os.path.exists(token):
         _write_staged(staging, summary, rows)
         return None

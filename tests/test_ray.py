@@ -66,8 +66,9 @@ def test_ray_build_has_the_local_shards(cluster, meshes, tmp_path):
     shas = _shard_shas(out)
     assert len(shas) > 1 and shas == _shard_shas(local)
     ray_objects, local_objects = read_manifest(out)["objects"], read_manifest(local)["objects"]
-    assert [(o["file"], o["status"], o["datapoints"]) for o in ray_objects] == \
-        [(o["file"], o["status"], o["datapoints"]) for o in local_objects]
+    untimed = lambda objects: [{k: v for k, v in o.items() if "seconds" not in k}  # noqa: E731
+                               for o in objects]
+    assert untimed(ray_objects) == untimed(local_objects)  # names, files, ids, counts, reasons
     assert not (out / ".staging").exists()
 
 
