@@ -29,8 +29,8 @@ pytestmark = pytest.mark.skipif(
 REPO = Path(__file__).resolve().parents[1]
 SMALL = {"render": {"images_per_pose": 3}, "grasps": {"target_num_grasps": 25},
          "shards": {"rows_per_shard": 150}}
-# Enough objects that the build is still running when the worker node is killed.
-NODE_LOSS_MESHES = ("bread.stl", "can.stl", "domino.obj", "duck.obj", "jenga.obj", "lego.obj",
+# Enough objects that the build is still running when the driver or a node is killed.
+EIGHT_MESHES = ("bread.stl", "can.stl", "domino.obj", "duck.obj", "jenga.obj", "lego.obj",
                     "bunny.obj", "bottle.stl")
 
 
@@ -118,23 +118,47 @@ def _alive_nodes(address: str) -> int:
     return int(done.stdout.split("alive nodes:")[-1].split()[0])
 
 
-def test_lost_worker_node_costs_only_its_objects(cluster, tmp_path):
+@pytest.fixture(scope="module")
+def eight(tmp_path_factory) -> tuple[Path, Path]:
+    """(folder of 8 bundled meshes, their local build)."""
+    meshes = tmp_path_factory.mktemp("eight")
+    for name in EIGHT_MESHES:
+        (meshes / name).write_bytes((REPO / "meshes" / name).read_bytes())
+    return meshes, _local_build(meshes, tmp_path_factory.mktemp("eight-local") / "data")
+
+
+def _build_command(meshes: Path, out: Path, address: str, tmp_path: Path) -> list[str]:
+    config = tmp_path / "small.yaml"
+    config.write_text(json.dumps(SMALL))
+    return [sys.executable, "-m", "datagen.cli", "build", "--meshes", str(meshes), "--out",
+            str(out), "--config", str(config), "--executor", "ray", "--address", address,
+            "--quiet"]
+
+
+def test_killed_ray_build_resumes_to_the_local_shards(cluster, eight, tmp_path):
+    address, _ = cluster
+    meshes, local = eight
+    out = tmp_path / "ray"
+    command = _build_command(meshes, out, address, tmp_path)
+    build = subprocess.Popen(command, cwd=REPO)
+    deadline = time.time() + 300
+    while not (out / "shards" / "shard-00000.h5").exists() and build.poll() is None:
+        assert time.time() < deadline
+        time.sleep(0.01)
+    build.kill()  # SIGKILL, mid-build: Ray cancels the dead driver's tasks
+    build.wait()
+    assert not read_manifest(out)["complete"]
+    assert subprocess.run(command, cwd=REPO).returncode == 0
+    assert _shard_shas(out) == _shard_shas(local)
+
+
+def test_lost_worker_node_costs_only_its_objects(cluster, eight, tmp_path):
     """Kill the worker node's raylet once the build has finished its first object: the tasks it
     held are retried on the head, and the shards are those of a local build."""
     address, nodes = cluster
-    meshes = tmp_path / "meshes"
-    meshes.mkdir()
-    for name in NODE_LOSS_MESHES:
-        (meshes / name).write_bytes((REPO / "meshes" / name).read_bytes())
-    local = _local_build(meshes, tmp_path / "local")
-
+    meshes, local = eight
     out = tmp_path / "ray"
-    config = tmp_path / "small.yaml"
-    config.write_text(json.dumps(SMALL))
-    command = [sys.executable, "-m", "datagen.cli", "build", "--meshes", str(meshes),
-               "--out", str(out), "--config", str(config), "--executor", "ray",
-               "--address", address, "--quiet"]
-    build = subprocess.Popen(command, cwd=REPO)
+    build = subprocess.Popen(_build_command(meshes, out, address, tmp_path), cwd=REPO)
     try:
         deadline = time.time() + 300
         while not list((out / ".staging").glob("object-*.h5")) and build.poll() is None:
@@ -152,7 +176,7 @@ def test_lost_worker_node_costs_only_its_objects(cluster, tmp_path):
         assert time.time() < deadline, "the killed node is still listed as alive"
         time.sleep(2)
     manifest = read_manifest(out)
-    assert manifest["complete"] and manifest["totals"]["objects"] == len(NODE_LOSS_MESHES)
+    assert manifest["complete"] and manifest["totals"]["objects"] == len(EIGHT_MESHES)
     assert _shard_shas(out) == _shard_shas(local)
 
 
