@@ -6,12 +6,17 @@ over objects, the worker seconds per stage summed over objects, and why objects 
 The build's wall time is not in the manifest; measure it around the build command
 (docs/performance.md shows how).
 
-    python benchmarks/build_report.py DATASET [DATASET ...]
+    python benchmarks/build_report.py DATASET [DATASET ...] [--group REGEX]
+
+--group prints the same figures per group of objects, the group being the first match of REGEX
+in the object's name, e.g. `--group '_c[0-9]'` for the complexity level of
+`datagen meshes synth` objects or `--group '[a-z]+$'` for their shape family.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 from collections import Counter
 from pathlib import Path
 
@@ -25,7 +30,7 @@ def _spread(values: list[float], fmt: str = "{:.0f}") -> str:
     return f"median {fmt.format(q[1])} (5%: {fmt.format(q[0])}, 95%: {fmt.format(q[2])})"
 
 
-def report(folder: Path) -> None:
+def report(folder: Path, group: str | None = None) -> None:
     stats = dataset_stats(folder)
     counts, objects = stats["counts"], stats["objects"]
     ok = [o for o in objects if o["datapoints"]]
@@ -52,13 +57,33 @@ def report(folder: Path) -> None:
     reasons = Counter(o["reason"] for o in objects if o["status"] != "ok")
     for reason, n in reasons.most_common():
         print(f"  skipped x{n}: {reason}")
+    if group:
+        _groups(objects, re.compile(group))
+
+
+def _groups(objects: list[dict], pattern: re.Pattern) -> None:
+    groups: dict[str, list[dict]] = {}
+    for o in objects:
+        match = pattern.search(o["name"])
+        groups.setdefault(match.group(0) if match else "(no match)", []).append(o)
+    print(f"  {'group':12s} {'objects':>7s} {'skipped':>7s} {'datapoints':>10s} {'positive':>8s} "
+          f"{'median object positive':>22s}")
+    for name, members in sorted(groups.items()):
+        ok = [o for o in members if o["datapoints"]]
+        points = sum(o["datapoints"] for o in ok)
+        positives = sum(o["positives"] for o in ok)
+        median = np.median([o["positive_rate"] for o in ok]) if ok else float("nan")
+        print(f"  {name:12s} {len(members):7d} {len(members) - len(ok):7d} {points:10,d} "
+              f"{positives / max(points, 1):8.1%} {median:22.1%}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("datasets", nargs="+", type=Path)
-    for folder in parser.parse_args().datasets:
-        report(folder)
+    parser.add_argument("--group", help="regular expression: figures per group of object names")
+    args = parser.parse_args()
+    for folder in args.datasets:
+        report(folder, args.group)
 
 
 if __name__ == "__main__":
