@@ -223,3 +223,13 @@ def test_resume_on_another_dataset_is_refused(data, tmp_path, capsys):
     moved = tmp_path / "moved"
     shutil.copytree(data, moved)
     assert main(["fit", "--out", str(run), "--resume", "--data", str(moved), "--steps", "6"]) == 0
+
+
+def test_verify_refuses_a_folder_without_a_manifest(tmp_path, capsys):
+    from train_fixtures import write_dexnet
+
+    dexnet = write_dexnet(tmp_path / "dexnet", make_rows(size=16))
+    assert main(["fit", "--data", str(dexnet), "--verify", *BASE, "--steps", "1",
+                 "--out", str(tmp_path / "run")]) == 2
+    assert "has no manifest.json to check its shards against" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

@@ -295,3 +295,19 @@ def test_damaged_shard_of_an_interrupted_build_is_rebuilt_on_resume(meshes, tmp_
     assert run.shards_repaired == [SHARD_1] and run.objects_built == 2  # duck and jenga
     assert read_manifest(out)["shards"] == read_manifest(whole)["shards"]
     assert verify_dataset(out).ok
+
+
+def test_train_fit_verify_trains_on_a_sound_dataset_and_refuses_a_damaged_one(copy, tmp_path, capsys):
+    from train.cli import main as train_main
+
+    args = ["fit", "--data", str(copy), "--verify", "--steps", "2", "--batch-size", "16",
+            "--workers", "0", "--device", "cpu", "--arch", "gqcnn2"]
+    assert train_main([*args, "--out", str(tmp_path / "sound")]) == 0
+    assert "every shard matches the manifest" in capsys.readouterr().out
+    assert (tmp_path / "sound" / "best.pt").is_file()
+
+    _truncate(copy / SHARD_1)
+    assert train_main([*args, "--out", str(tmp_path / "damaged")]) == 2
+    err = capsys.readouterr().err
+    assert f"{SHARD_1}: damaged" in err and "rerun the `datagen build` command" in err
+    assert not (tmp_path / "damaged").exists()  # refused before the run folder is made

@@ -35,6 +35,8 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--optimizer", choices=OPTIMIZERS)
     fit.add_argument("--workers", type=int)
     fit.add_argument("--device", choices=DEVICES)
+    fit.add_argument("--verify", action="store_true",
+                     help="check every shard's size and sha256 against the manifest first")
     ev = sub.add_parser("eval", help="evaluate a run's best checkpoint")
     ev.add_argument("run", help="run folder written by train fit")
     ev.add_argument("--data", help="evaluate on every row of this dataset instead")
@@ -72,6 +74,8 @@ def _fit(args: argparse.Namespace) -> int:
         if "data" not in given:
             raise ConfigError("train fit: --data is required; give a dataset folder.")
         config = load_config(args.config, {**given, "out": args.out})
+    if getattr(args, "verify", False):
+        _verify_data(config.data)
     _print_fitted(config, fit(config, resume=args.resume))
     return 0
 
@@ -102,6 +106,24 @@ def _eval(args: argparse.Namespace) -> int:
               f"  ECE {final['ece']:.4f}  calibrated ECE {final['calibrated']['ece']:.4f}")
     print(f"  plots: calibration.png roc.png pr.png learning_curves.png in {report['run']}")
     return 0
+
+
+def _verify_data(data: str) -> None:
+    """`train fit --verify`: every shard's size and sha256 against the dataset's manifest, before
+    anything is trained; `datagen verify` checks the contents as well."""
+    from pathlib import Path
+
+    from datagen.schema import MANIFEST_NAME
+    from datagen.verify import format_report, verify_dataset
+
+    if not (Path(data) / MANIFEST_NAME).is_file():
+        raise ConfigError(f"--verify: {data} has no {MANIFEST_NAME} to check its shards against "
+                          "(a Dex-Net 2.0 folder has no checksums); drop --verify.")
+    report = verify_dataset(data, progress=True, contents=False)
+    print(format_report(report), file=sys.stderr if not report.ok else sys.stdout, flush=True)
+    if not report.ok:
+        raise DatasetError(f"--verify: {data} failed the check above; rerun the `datagen build` "
+                           "command that made it to repair the shards, then train.")
 
 
 def _print_fitted(config, metrics: dict) -> None:
@@ -160,7 +182,8 @@ def _fit_seeds(args: argparse.Namespace) -> int:
     for seed in seeds:
         folder = out / f"seed-{seed}"
         print(f"{folder}: seed {seed} ({seeds.index(seed) + 1} of {len(seeds)})", flush=True)
-        one = argparse.Namespace(**{**vars(args), "seeds": None, "seed": seed, "out": str(folder)})
+        one = argparse.Namespace(**{**vars(args), "seeds": None, "seed": seed, "out": str(folder),
+                                    "verify": args.verify and seed == seeds[0]})
         if args.resume and seed not in started:
             from train.fit import fit
 
