@@ -207,3 +207,38 @@ def test_loader_yields_model_ready_dtypes(shards):
         BlockShuffleStream(shards, np.arange(120), 16, shuffle=True), 0)))
     assert depth.shape == (16, 8, 8) and depth.dtype == torch.float32
     assert z.shape == (16,) and label.dtype == torch.int64
+
+
+def test_dexnet_open_reads_only_the_image_headers(rows, tmp_path, monkeypatch):
+    # Dex-Net 2.0 has 6,729 compressed files: opening must not inflate the depth images or poses
+    import train.data as data_module
+
+    root = write_dexnet(tmp_path, rows, per_file=50)
+    loaded = []
+    real_npz = data_module._npz
+    monkeypatch.setattr(data_module, "_npz", lambda stem: loaded.append(stem.name) or real_npz(stem))
+    ds = open_dataset(root)
+    assert len(ds) == 120 and ds.out_size == 8
+    assert sorted(loaded) == sorted(f"{field}_{k:05d}" for k in range(3) for field in
+                                    ("robust_ferrari_canny", "object_labels", "pose_labels",
+                                     "image_labels"))
+    loaded.clear()
+    got = ds.read(1, 0, 2)  # the images of a file are inflated when training first reads it
+    assert loaded == ["depth_ims_tf_table_00001", "hand_poses_00001", "robust_ferrari_canny_00001"]
+    np.testing.assert_array_equal(got["depth_ims"], rows["depth_ims"][50:52])
+    np.testing.assert_array_equal(got["grasp_depth"], rows["hand_pose"][50:52, 2])
+
+
+def test_dexnet_open_checks_image_shapes_from_headers(rows, tmp_path):
+    root = write_dexnet(tmp_path, rows, per_file=50)
+    np.savez_compressed(root / "tensors" / "depth_ims_tf_table_00001.npz",
+                        np.zeros((50, 8, 9, 1), np.float32))
+    with pytest.raises(DatasetError, match=r"depth_ims_tf_table_00001.npz: shape \(50, 8, 9, 1\)"):
+        open_dataset(root)
+    np.savez_compressed(root / "tensors" / "depth_ims_tf_table_00001.npz",
+                        np.zeros((50, 16, 16, 1), np.float32))
+    with pytest.raises(DatasetError, match="16 px crops, earlier files have 8 px"):
+        open_dataset(root)
+    (root / "tensors" / "depth_ims_tf_table_00001.npz").write_bytes(b"not a zip")
+    with pytest.raises(DatasetError, match="not an np.savez_compressed file"):
+        open_dataset(root)

@@ -216,6 +216,25 @@ def _npz(stem: Path) -> np.ndarray:
         raise DatasetError(f"{path}: not an np.savez_compressed file with key arr_0; re-export it.") from None
 
 
+def _npz_shape(stem: Path) -> tuple[int, ...]:
+    """The shape of arr_0 in `stem`.npz from its .npy header: of a compressed member only the
+    first few hundred bytes are inflated (numpy.lib.format.read_magic / read_array_header_*)."""
+    import zipfile
+
+    path = stem.with_name(stem.name + ".npz")
+    try:
+        with zipfile.ZipFile(path) as archive, archive.open("arr_0.npy") as member:
+            version = np.lib.format.read_magic(member)
+            read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                           else np.lib.format.read_array_header_2_0)
+            shape, _, _ = read_header(member)
+            return tuple(int(v) for v in shape)
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: missing; every tensors/ file number needs all fields.") from None
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        raise DatasetError(f"{path}: not an np.savez_compressed file with key arr_0; re-export it.") from None
+
+
 def _dexnet_threshold(root: Path) -> float:
     """The label threshold of a Dex-Net folder: metadata.json's label_threshold when a
     `datagen export` wrote one (the dataset's own), else Dex-Net's 0.002."""
@@ -243,19 +262,21 @@ def _open_dexnet(root: Path) -> Dataset:
     ids = {name: [] for name in _DEXNET_IDS}
     out_size = None
     for number in numbers:
-        depth = _npz(tensors / f"depth_ims_tf_table_{number}")
-        if depth.ndim != 4 or depth.shape[1] != depth.shape[2] or depth.shape[3] != 1:
-            raise DatasetError(f"{tensors}/depth_ims_tf_table_{number}.npz: shape {depth.shape}, "
+        # the images and poses are checked by their .npy headers alone: opening Dex-Net 2.0's
+        # 6,729 files decompresses only the small label and id columns
+        depth = _npz_shape(tensors / f"depth_ims_tf_table_{number}")
+        if len(depth) != 4 or depth[1] != depth[2] or depth[3] != 1:
+            raise DatasetError(f"{tensors}/depth_ims_tf_table_{number}.npz: shape {depth}, "
                                "expected (N, S, S, 1); re-export the dataset.")
         if out_size is None:
-            out_size = depth.shape[1]
-        elif depth.shape[1] != out_size:
-            raise DatasetError(f"{tensors}/depth_ims_tf_table_{number}.npz: {depth.shape[1]} px crops, "
+            out_size = depth[1]
+        elif depth[1] != out_size:
+            raise DatasetError(f"{tensors}/depth_ims_tf_table_{number}.npz: {depth[1]} px crops, "
                                f"earlier files have {out_size} px; export all files at one crop size.")
-        n = depth.shape[0]
+        n = depth[0]
         quality = _npz(tensors / f"robust_ferrari_canny_{number}")
-        poses = _npz(tensors / f"hand_poses_{number}")
-        if len(quality) != n or len(poses) != n or poses.ndim != 2 or poses.shape[1] < 3:
+        poses = _npz_shape(tensors / f"hand_poses_{number}")
+        if len(quality) != n or len(poses) != 2 or poses[0] != n or poses[1] < 3:
             raise DatasetError(f"{tensors}: file number {number} has fields of different lengths "
                                "or hand_poses without a z column; re-export it.")
         labels.append((quality.reshape(-1) > threshold).astype(np.uint8))
