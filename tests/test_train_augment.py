@@ -93,3 +93,22 @@ def test_network_inputs_are_standardised(batch):
     assert image.shape == (2000, 1, 16, 16) and zn.shape == (2000, 1)
     assert abs(image.mean().item()) < 1e-3 and image.std().item() == pytest.approx(1.0, abs=1e-3)
     assert abs(zn.mean().item()) < 1e-3 and zn.std().item() == pytest.approx(1.0, abs=1e-3)
+
+
+def test_gp_grid_scales_with_the_crop_size():
+    from train.augment import gp_grid_size
+
+    assert [gp_grid_size(s) for s in (32, 64, 96)] == [8, 16, 24]  # one value per 4 x 4 px
+    assert gp_grid_size(48, gp_grid=4) == 6 and gp_grid_size(2) == 1
+    # at 64 px the noise is exactly a 16 x 16 grid of the run's draws, upsampled bicubically
+    n = 6
+    depth, z = torch.full((n, 64, 64), 0.7), torch.full((n,), 0.68)
+    out, _ = augment(depth, z, frozenset({"gp"}), np.random.default_rng(5))
+    rng = np.random.default_rng(5)
+    chosen = rng.random(n) < 0.5
+    grid = torch.from_numpy(rng.normal(0.0, 0.005, (n, 1, 16, 16)).astype(np.float32))
+    expected = torch.nn.functional.interpolate(grid, size=(64, 64), mode="bicubic",
+                                               align_corners=False)[:, 0]
+    assert 0 < chosen.sum() < n
+    torch.testing.assert_close(out - depth, expected * torch.from_numpy(chosen)[:, None, None],
+                               atol=1e-6, rtol=0)

@@ -7,8 +7,10 @@ so no generator state is checkpointed and a resumed run draws the same values.
   sym   : flip each image vertically (p 0.5) and horizontally (p 0.5); z unchanged
   mult  : multiply all pixels of an image by g ~ Gamma(shape k, scale 1/k), k = 1000
   multz : also multiply z by the same g, so the scene and the grasp move together (turns mult on)
-  gp    : with p 0.5 add a k x k grid of N(0, sigma^2) values (k = 8, sigma = 0.005 m)
-          upsampled bicubically to the image size: smooth, correlated depth noise
+  gp    : with p 0.5 add a k x k grid of N(0, sigma^2) values (k = 8 at 32 px, sigma = 0.005 m)
+          upsampled bicubically to the image size: smooth, correlated depth noise. The grid
+          scales with the crop (`gp_grid_size`: 16 at 64 px, 24 at 96 px), one grid value per
+          4 x 4 pixels as in gqcnn, whose grid is the image size over a rescale factor of 4
 """
 
 from __future__ import annotations
@@ -38,8 +40,16 @@ def augment(depth: torch.Tensor, z: torch.Tensor, augs: frozenset[str], rng: np.
             z = z * factor
     if "gp" in augs:
         chosen = on_device(rng.random(n) < gp_prob)
-        grid = on_device(rng.normal(0.0, gp_sigma, (n, 1, gp_grid, gp_grid)))
+        cells = gp_grid_size(size, gp_grid)
+        grid = on_device(rng.normal(0.0, gp_sigma, (n, 1, cells, cells)))
         noise = F.interpolate(grid, size=(size, size), mode="bicubic", align_corners=False)
         depth = depth + noise[:, 0] * chosen[:, None, None]
     return depth, z
 
+
+
+def gp_grid_size(size: int, gp_grid: int = 8) -> int:
+    """The GP noise grid of a size x size crop: `gp_grid` (the grid of Dex-Net's 32 px crop)
+    scaled with the crop, so the noise keeps its correlation length in pixels: 8 at 32 px,
+    16 at 64, 24 at 96 (at least 1)."""
+    return max(1, round(gp_grid * size / 32))
