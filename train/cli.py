@@ -9,9 +9,11 @@ import sys
 from datagen.config import ConfigError
 from datagen.shards import DatasetError
 from train.config import ARCHS, DEVICES, OPTIMIZERS, SPLITS, load_config, read_run_config, validate
+from train.precision import PRECISIONS
 
 # flags a resumed run may change; everything else is fixed by the run's config.json
 RESUME_FLAGS = ("data", "epochs", "steps", "workers", "device")
+RESUME_FLAGS += ("precision", "compile")  # the weights stay float32 in every precision
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -33,6 +35,10 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--optimizer", choices=OPTIMIZERS)
     fit.add_argument("--workers", type=int)
     fit.add_argument("--device", choices=DEVICES)
+    fit.add_argument("--precision", choices=PRECISIONS,
+                     help="fp32 (default) | bf16 autocast, float32 weights | auto: bf16 where native")
+    fit.add_argument("--compile", action="store_true", default=None,
+                     help="torch.compile the network (docs/performance.md says where it helps)")
     ev = sub.add_parser("eval", help="evaluate a run's best checkpoint")
     ev.add_argument("run", help="run folder written by train fit")
     ev.add_argument("--data", help="evaluate on every row of this dataset instead")
@@ -46,6 +52,7 @@ def _fit(args: argparse.Namespace) -> int:
 
     keys = ("data", "split", "arch", "aug", "epochs", "steps", "seed", "batch_size", "lr",
             "optimizer", "workers", "device")
+    keys += ("precision", "compile")
     given = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
     if args.resume:
         fixed = sorted(set(given) - set(RESUME_FLAGS)) + (["config"] if args.config else [])

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from datagen.config import ConfigError, load_yaml_config, merge_config
+from train.precision import PRECISIONS
 
 SPLITS = ("image", "view", "pose", "object", "datapoint")
 ARCHS = ("gqcnn2", "improved")
@@ -61,6 +62,11 @@ class TrainConfig:
     checkpoint_every: int = 500  # steps between last.pt saves (also at every validation)
     block_rows: int = 256  # rows read contiguously from one shard; the unit of shuffling
     window_batches: int = 32  # batches drawn from one in-memory window of shuffled blocks
+    # precision of the forward pass (train/precision.py): fp32 | bf16 (autocast; float32 master
+    # weights, gradients and loss) | auto (bf16 where the CPU or GPU runs it natively);
+    # config.json records the resolved fp32 or bf16
+    precision: str = "fp32"
+    compile: bool = False  # torch.compile the network (docs/performance.md: where it helps)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -87,6 +93,8 @@ def validate(config: TrainConfig) -> TrainConfig:
             raise ConfigError(
                 f"--{key.replace('_', '-')} {getattr(config, key)!r}: choose one of {', '.join(valid)}."
             )
+    if config.precision not in PRECISIONS:
+        raise ConfigError(f"--precision {config.precision!r}: choose one of {', '.join(PRECISIONS)}.")
     unknown = config.aug_set() - set(AUGMENTATIONS)
     if unknown or (config.aug not in ("none", "all") and not config.aug_set()):
         raise ConfigError(

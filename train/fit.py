@@ -50,6 +50,7 @@ from train.data import Dataset, open_dataset
 from train.loader import BlockShuffleStream, make_loader
 from train.metrics import margins, probabilities, summarise
 from train.models import build_model
+from train.precision import autocast, resolve_precision
 from train.normalisation import (compute_normalisation, load_normalisation, network_inputs,
                                  save_normalisation)
 from train.split import check_same_dataset, load_split, make_split, save_split, split_rows
@@ -141,6 +142,7 @@ def open_run(config: TrainConfig, resume: bool) -> Run:
         raise ConfigError(f"--resume: {folder}/last.pt not found; start the run without --resume.")
     checkpoint = load_checkpoint(folder / "last.pt") if resume else None
     config = dataclasses.replace(config, lr=config.resolved_lr())
+    config = dataclasses.replace(config, precision=resolve_precision(config.precision, device))
     if rank == 0:
         folder.mkdir(parents=True, exist_ok=True)
         write_json_atomic(folder / "config.json", config.to_dict())
@@ -159,6 +161,8 @@ def open_run(config: TrainConfig, resume: bool) -> Run:
                            "or use more data.")
     model = init_model(config, dataset.out_size, float(dataset.labels[train_rows].mean()), device)
     model, net = _parallel(model, device, world, local_rank)
+    if config.compile:
+        net = torch.compile(net)  # model stays uncompiled: its state_dict keys are unchanged
     optimizer, scheduler = make_optimizer(config, model)
     run = Run(config, folder, rank, world, device, dataset, norm, train_stream, val_stream,
               total_steps=config.steps or config.epochs * len(train_stream),
@@ -201,7 +205,9 @@ def train_step(run: Run, batch: tuple[torch.Tensor, ...]) -> None:
     if run.augs:
         depth, z = augment(depth, z, run.augs, augmentation_rng(config.seed, run.rank, run.step),
                            config.gamma_shape, config.gp_prob, config.gp_grid, config.gp_sigma)
-    logits = run.net(*network_inputs(depth, z, run.norm))
+    with autocast(run.device, config.precision):  # float32 weights; bf16 compute where asked
+        logits = run.net(*network_inputs(depth, z, run.norm))
+    logits = logits.float()  # the loss and its gradient's start in float32
     loss = F.cross_entropy(logits, label, weight=run.class_weight)
     run.optimizer.zero_grad(set_to_none=True)
     loss.backward()
