@@ -109,3 +109,19 @@ def test_channel_lrn_equals_torch_local_response_norm():
     x = torch.randn(2, 7, 3, 3, dtype=torch.float64) * 50
     torch.testing.assert_close(ChannelLRN(7, 5, alpha=0.1, beta=0.5, k=2.0)(x),
                                torch.nn.LocalResponseNorm(5, 0.1, 0.5, 2.0)(x))
+
+
+@pytest.mark.parametrize("size", [64, 96])
+def test_cost_grows_with_the_crop_area(size):
+    # every convolution and the first fully connected layer scale with the pixel count; the
+    # layers after it (and GQ-CNN 2.0's pose stream) do not: known differences in FLOPs
+    area = (size // 32) ** 2
+    improved = [describe(build_model("improved", s), s) for s in (32, size)]
+    assert improved[1]["flops"] - area * improved[0]["flops"] == -(area - 1) * 2 * 1024 * 2
+    assert build_model("improved", size).fc4.in_features == 256 * (size // 4) ** 2
+    gqcnn2 = [describe(build_model("gqcnn2", s), s) for s in (32, size)]
+    fixed = 2 * (1 * 16 + 1040 * 1024 + 1024 * 2)  # pc1, fc4, fc5
+    assert gqcnn2[1]["flops"] - area * gqcnn2[0]["flops"] == -(area - 1) * fixed
+    with torch.no_grad():
+        out = build_model("improved", size).eval()(torch.randn(3, 1, size, size), torch.randn(3, 1))
+    assert out.shape == (3, 2) and torch.isfinite(out).all()
