@@ -115,3 +115,21 @@ def test_unknown_precision_is_refused(data, tmp_path, capsys):
 
     with pytest.raises(ConfigError, match="--precision 'fp16'"):
         load_config(None, {"data": str(data), "out": str(tmp_path), "precision": "fp16"})
+
+
+def test_compile_wraps_the_stepping_network_but_not_the_checkpoint(data, tmp_path, monkeypatch):
+    compiled = []
+
+    def fake_compile(module):  # records the call; a real compile takes minutes on a small CPU
+        compiled.append(module)
+        return module
+
+    monkeypatch.setattr(torch, "compile", fake_compile)
+    out = tmp_path / "compiled"
+    assert main(["fit", "--data", str(data), "--out", str(out), *ARGS, "--arch", "gqcnn2",
+                 "--steps", "2", "--compile"]) == 0
+    assert len(compiled) == 1 and json.loads((out / "config.json").read_text())["compile"] is True
+    weights = torch.load(out / "last.pt", weights_only=False)["model"]
+    assert "fc3.weight" in weights and not any(k.startswith("_orig_mod") for k in weights)
+    assert main(["fit", "--out", str(out), "--resume", "--steps", "3", "--no-compile"]) == 0
+    assert len(compiled) == 1 and json.loads((out / "config.json").read_text())["compile"] is False

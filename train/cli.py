@@ -37,7 +37,7 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--device", choices=DEVICES)
     fit.add_argument("--precision", choices=PRECISIONS,
                      help="fp32 (default) | bf16 autocast, float32 weights | auto: bf16 where native")
-    fit.add_argument("--compile", action="store_true", default=None,
+    fit.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
                      help="torch.compile the network (docs/performance.md says where it helps)")
     ev = sub.add_parser("eval", help="evaluate a run's best checkpoint")
     ev.add_argument("run", help="run folder written by train fit")
