@@ -50,9 +50,9 @@ from train.data import Dataset, open_dataset
 from train.loader import BlockShuffleStream, make_loader
 from train.metrics import margins, probabilities, summarise
 from train.models import build_model
-from train.precision import autocast, resolve_precision
 from train.normalisation import (compute_normalisation, load_normalisation, network_inputs,
                                  save_normalisation)
+from train.precision import autocast, resolve_precision
 from train.split import check_same_dataset, load_split, make_split, save_split, split_rows
 
 LOG_FIELDS = ("step", "epoch", "phase", "loss", "accuracy", "lr", "samples_per_s",
