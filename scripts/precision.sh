@@ -33,3 +33,4 @@ else
   run bf16
   run fp32
 fi
+python scripts/results_table.py runs/precision
