@@ -258,6 +258,18 @@ def open_executor(kind: str, config, out: Path, workers: int, address: str | Non
     return LocalProcesses(config, workers)
 
 
+def _client_server_port() -> list[str]:
+    """`--ray-client-server-port` on a free port where the Ray Client server can start at all:
+    plain `pip install ray` lacks its dependencies, and `ray start` then refuses the flag."""
+    try:  # a private helper of Ray's, the check `ray start` itself makes (Ray 2.61)
+        from ray._private.utils import get_ray_client_dependency_error
+    except ImportError:
+        return []  # without the flag, a Ray that can run the client server uses its port 10001
+    if get_ray_client_dependency_error() is not None:
+        return []
+    return ["--ray-client-server-port", str(_free_port())]
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -290,14 +302,15 @@ def local_ray_nodes(count: int = 2, cpus_per_node: int = 1,
         # Free ports for what would otherwise take a fixed one, which another Ray instance on
         # the machine may hold.
         head = ray_cli + ["--head", "--port", str(port), "--include-dashboard", "false",
-                          "--dashboard-port", str(_free_port()),
-                          "--ray-client-server-port", str(_free_port())]
+                          "--dashboard-port", str(_free_port()), *_client_server_port()]
         for index in range(count):
             command = (head if index == 0 else ray_cli + ["--address", address]) + common + [
                 "--dashboard-agent-listen-port", str(_free_port())]
-            nodes.append(subprocess.Popen(command, start_new_session=True,
-                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-            _wait_for_nodes(address, len(nodes), nodes[-1])
+            log = Path(temp_dir) / f"ray-start-{index}.log"
+            with open(log, "wb") as handle:
+                nodes.append(subprocess.Popen(command, start_new_session=True, stdout=handle,
+                                              stderr=subprocess.STDOUT))
+            _wait_for_nodes(address, len(nodes), nodes[-1], log)
         yield address, nodes
     finally:
         for node in reversed(nodes):
@@ -310,21 +323,29 @@ def local_ray_nodes(count: int = 2, cpus_per_node: int = 1,
                 os.environ[name] = value
 
 
-def _wait_for_nodes(address: str, count: int, starting: subprocess.Popen,
+def _wait_for_nodes(address: str, count: int, starting: subprocess.Popen, log: Path,
                     timeout: float = 120.0) -> None:
-    """Block until the cluster at `address` has `count` live nodes."""
+    """Block until the cluster at `address` has `count` live nodes; the error of a node that
+    does not come up ends with the last lines of its `ray start` output (`log`)."""
     check = ("import ray, sys; ray.init(address=sys.argv[1], log_to_driver=False); "
              "print('alive nodes:', sum(n['Alive'] for n in ray.nodes()))")
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if starting.poll() is not None:
-            raise RuntimeError(f"ray start exited with status {starting.returncode}")
-        done = subprocess.run([sys.executable, "-c", check, address], capture_output=True,
-                              text=True)
+            tail = log.read_text(errors="replace").strip().splitlines()[-15:]
+            raise RuntimeError(f"ray start exited with status {starting.returncode}:\n"
+                               + "\n".join(tail))
+        try:  # ray.init can wait minutes for a head that is still starting: bound each try
+            done = subprocess.run([sys.executable, "-c", check, address], capture_output=True,
+                                  text=True, timeout=min(max(deadline - time.monotonic(), 1.0), 30.0))
+        except subprocess.TimeoutExpired:
+            continue
         if done.returncode == 0 and int(done.stdout.split("alive nodes:")[-1].split()[0]) >= count:
             return
         time.sleep(1.0)
-    raise RuntimeError(f"the Ray cluster at {address} did not reach {count} nodes in {timeout} s")
+    tail = log.read_text(errors="replace").strip().splitlines()[-15:]
+    raise RuntimeError(f"the Ray cluster at {address} did not reach {count} nodes in {timeout} s:\n"
+                       + "\n".join(tail))
 
 
 def _stop_group(node: subprocess.Popen, grace: float = 5.0) -> None:
