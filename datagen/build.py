@@ -21,7 +21,6 @@ import platform
 import shutil
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -306,13 +305,13 @@ def _open_output(out: Path, config: BuildConfig, meshes: list[Path],
 
 
 def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: BuildConfig,
-                   workers: int, progress: bool, run: BuildRun) -> None:
+                   runner, progress: bool, run: BuildRun) -> None:
     """Rewrite every shard the manifest lists that is missing or not the file it records.
 
     The shards are the objects' rows in mesh order cut every rows_per_shard rows, so shard k holds
     a known row range, and the objects whose rows overlap it are known from their datapoints
     (and, in an unfinished build, the cursor's rows of the next object). Those objects run
-    through the pipeline again (deterministic: the same rows), the shard is written under a new
+    through the pipeline again on the build's executor `runner` (deterministic: the same rows), the shard is written under a new
     name and replaces the damaged one only if its sha256 is the manifest's.
     """
     from tqdm import tqdm
@@ -356,25 +355,16 @@ def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
         names = ", ".join(meshes[i].name for i in holders[k])
         say(f"{manifest.shards[k].file}: {reason}; rebuilding it from {names}")
 
-    todo = [i for i in indices if not staged[i].exists()]
-    bar = tqdm(total=len(todo), desc="repair", unit="obj", disable=not progress,
+    jobs = [ObjectJob(meshes[i], staged[i]) for i in indices]
+    bar = tqdm(total=len(jobs), desc="repair", unit="obj", disable=not progress,
                dynamic_ncols=True)
-    try:
-        if workers > 1 and len(todo) > 1:
-            with ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
-                futures = [pool.submit(_stage_object, str(meshes[i]), config, str(staged[i]))
-                           for i in todo]
-                for future in as_completed(futures):
-                    future.result()
-                    bar.update(1)
-        else:
-            for i in todo:
-                _stage_object(str(meshes[i]), config, str(staged[i]))
-                bar.update(1)
+    rows_of = {}
+    try:  # the build's own executor: staged objects are read, the others computed
+        for i, (_, rows) in zip(indices, results_in_order(runner, jobs)):
+            rows_of[i] = rows
+            bar.update(1)
     finally:
         bar.close()
-
-    rows_of = {i: _read_staged(staged[i])[1] for i in indices}
     for i in indices:
         if rows_of[i] is None or len(rows_of[i]["label"]) < counts[i]:
             raise BuildError(f"--meshes: {meshes[i].name} now yields fewer datapoints than the "
@@ -436,8 +426,6 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
     on a Ray instance with `workers` CPUs started here): datagen/executors.py. The shards do not
     depend on it.
     """
-    from tqdm import tqdm
-
     validate(config)  # before anything in `out` is touched
     check_executor(executor, address, workers)
     out = Path(out)
@@ -455,7 +443,21 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
     for stale in staging_dir.glob("*.tmp"):
         stale.unlink()
     run = run if run is not None else BuildRun()
-    _repair_shards(out, manifest, meshes, config, workers or os.cpu_count() or 1, progress, run)
+    workers = workers or os.cpu_count() or 1
+    runner = open_executor(executor, config, out, workers, address)  # before the bars: Ray logs
+    try:
+        return _build_objects(out, manifest, meshes, config, runner, progress, run)
+    finally:
+        runner.close()
+
+
+def _build_objects(out: Path, manifest: Manifest, meshes: list[Path], config: BuildConfig,
+                   runner, progress: bool, run: BuildRun) -> dict:
+    """Repair damaged shards, then run the objects after the manifest's cursor through `runner`
+    and append their rows to the shards in mesh order; returns the finished manifest."""
+    from tqdm import tqdm
+
+    _repair_shards(out, manifest, meshes, config, runner, progress, run)
 
     first, skip_rows = manifest.cursor
     # Objects before the cursor's are in the shards already; their summaries are in the manifest.
@@ -463,11 +465,9 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
     ids = [object_id_for(p, config.ingest) for p in meshes]
     staged = {i: _staging_file(out, i, ids[i]) for i in range(first, len(meshes))}
 
-    workers = workers or os.cpu_count() or 1
     unwritten: list[list[int]] = []  # [object index, its rows, rows not yet in a shard], in order
     consumed = first  # objects before this one are read from staging
     produced = 0
-    runner = open_executor(executor, config, out, workers, address)  # before the bar: Ray logs
     started = time.perf_counter()
     bar = tqdm(total=len(meshes), initial=first, unit="obj", disable=not progress,
                desc="objects", dynamic_ncols=True)
@@ -511,7 +511,6 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
         writer.close()  # the remaining rows form the last, shorter shard
     finally:
         bar.close()
-        runner.close()
 
     manifest.objects = summaries
     manifest.cursor = (len(meshes), 0)
@@ -519,7 +518,7 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
     manifest.update_totals()
     manifest.complete = True
     manifest.write(out)
-    shutil.rmtree(staging_dir, ignore_errors=True)
+    shutil.rmtree(out / STAGING, ignore_errors=True)
     run.objects_built, run.datapoints_written = len(meshes) - first, produced
     return manifest.to_dict()
 

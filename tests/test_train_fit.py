@@ -13,6 +13,7 @@ from train.fit import validation_metrics
 from train.loader import BlockShuffleStream
 from train.normalisation import compute_normalisation
 from train_fixtures import make_rows, write_shards, one_torch_thread
+from train_fixtures import cli_error as _error
 
 BASE = ["--arch", "gqcnn2", "--batch-size", "16", "--lr", "1e-3", "--workers", "0",
         "--device", "cpu", "--aug", "all"]
@@ -163,14 +164,6 @@ def test_imbalanced_training_does_not_collapse(tmp_path):
                  "--out", str(tmp_path / "run"), "--steps", "30", "--seed", "1"]) == 0
     best = json.loads((tmp_path / "run" / "metrics.json").read_text())["best"]
     assert best["predicted_positive_rate"] > 0.1 and best["accuracy"] > 0.9
-
-
-def _error(capsys, argv):
-    capsys.readouterr()
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip()
-    assert "Traceback" not in err and len(err.splitlines()) == 1
-    return err
 
 
 def test_cli_errors_for_degenerate_data(tmp_path, capsys):

@@ -23,6 +23,7 @@ from train.models import build_model
 from train.recipes import he_truncated_normal_
 from train.split import split_sides
 from train_fixtures import make_rows, one_torch_thread, write_shards
+from train_fixtures import cli_error as _error
 
 REPO = Path(__file__).resolve().parents[1]
 BASE = ["--arch", "gqcnn2", "--batch-size", "16", "--lr", "1e-3", "--workers", "0",
@@ -46,14 +47,6 @@ def _json(capsys, argv):
     capsys.readouterr()
     assert main(argv) == 0
     return json.loads(capsys.readouterr().out)
-
-
-def _error(capsys, argv):
-    capsys.readouterr()
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip()
-    assert "Traceback" not in err and len(err.splitlines()) == 1
-    return err
 
 
 def test_three_sides_and_eval_on_test_by_default(trained, capsys):

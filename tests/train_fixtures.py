@@ -110,3 +110,15 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+def cli_error(capsys, argv):
+    """Run `train ARGV`, which must fail with exit status 2 and one line on stderr (no
+    traceback); returns that line."""
+    from train.cli import main
+
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1
+    return err

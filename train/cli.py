@@ -13,8 +13,8 @@ from train.recipes import RECIPES
 from train.precision import PRECISIONS
 
 # flags a resumed run may change; everything else is fixed by the run's config.json
-RESUME_FLAGS = ("data", "epochs", "steps", "workers", "device")
-RESUME_FLAGS += ("precision", "compile")  # the weights stay float32 in every precision
+# (precision and compile too: the weights stay float32 in every precision)
+RESUME_FLAGS = ("data", "epochs", "steps", "workers", "device", "precision", "compile")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -59,8 +59,7 @@ def _fit(args: argparse.Namespace) -> int:
     from train.fit import fit
 
     keys = ("data", "split", "arch", "aug", "epochs", "steps", "seed", "batch_size", "lr",
-            "optimizer", "workers", "device")
-    keys += ("precision", "compile")
+            "optimizer", "workers", "device", "precision", "compile")
     given = {k: getattr(args, k) for k in keys if getattr(args, k) is not None}
     given.update(_split_and_recipe_given(args))
     if args.resume:
