@@ -147,12 +147,13 @@ def _object_rows(path: Path, config: BuildConfig, summary: ObjectSummary) -> dic
         samples = np.zeros(len(grasps), dtype=np.int32)
         std_err = np.zeros(len(grasps))
         if len(labelled):
+            streams = [stage_rng(seed, oid, f"quality/{key}") for key in grasps.keys[labelled]]
             labels = robust_labels(caster, grasps.centers[labelled], grasps.axes[labelled],
-                                   *physics, stage_rng(seed, oid, "quality"))
+                                   *physics, streams)
             robust[labelled], samples[labelled] = labels.robust, labels.samples
             std_err[labelled] = labels.std_err
 
-    grasp_ids = np.array([derive_id("grasp", oid, g) for g in range(len(grasps))], dtype=np.int64)
+    grasp_ids = np.array([derive_id("grasp", oid, int(key)) for key in grasps.keys], dtype=np.int64)
     render, crops = config.render, config.crops
     threshold = config.quality.label_threshold
     chunks = []
@@ -165,9 +166,9 @@ def _object_rows(path: Path, config: BuildConfig, summary: ObjectSummary) -> dic
         pose_robust = np.where(free, robust[keep], 0.0).astype(np.float32)
         pose_std_err = np.where(free, std_err[keep], 0.0).astype(np.float32)
         pose_id = derive_id("pose", oid, pose_index)
-        cam_poses, intrinsics, offsets = sample_cameras(
-            stage_rng(seed, oid, f"render/{pose_index}"), render.images_per_pose, render
-        )
+        cam_poses, intrinsics, offsets = (np.concatenate(parts) for parts in zip(*(
+            sample_cameras(stage_rng(seed, oid, f"render/{pose_index}/{view}"), 1, render)
+            for view in range(render.images_per_pose))))
         # The table is the same everywhere, so moving the object by an offset on it is moving
         # the camera by minus the offset: every image of a pose then shares one object transform.
         cam_poses = cam_poses.copy()

@@ -26,6 +26,9 @@ class Grasps:
     widths : (n,) distance between the contacts.
     contacts : (n, 2, 3) contact points; jaw 0 closes along +axis onto contact 0, jaw 1 along -axis.
     normals_in : (n, 2, 3) unit inward surface normals at the contacts.
+    keys : (n,) int64 index of the candidate each grasp came from (`sample_antipodal`; 0..n-1
+        when not given): the grasp's identity, from which its id and its random streams derive,
+        so a grasp kept or dropped elsewhere does not rename it.
     """
 
     centers: np.ndarray
@@ -33,6 +36,11 @@ class Grasps:
     widths: np.ndarray
     contacts: np.ndarray
     normals_in: np.ndarray
+    keys: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.keys is None:
+            self.keys = np.arange(len(self.centers), dtype=np.int64)
 
     def __len__(self) -> int:
         return len(self.centers)
@@ -46,6 +54,7 @@ class Grasps:
             widths=self.widths[sel],
             contacts=self.contacts[sel],
             normals_in=self.normals_in[sel],
+            keys=self.keys[sel],
         )
 
     @classmethod
@@ -56,6 +65,7 @@ class Grasps:
             widths=np.zeros(0),
             contacts=np.zeros((0, 2, 3)),
             normals_in=np.zeros((0, 2, 3)),
+            keys=np.zeros(0, dtype=np.int64),
         )
 
 
@@ -129,6 +139,12 @@ def sample_antipodal(
     along v is cast once (both jaws, all candidates in one batch); a pair is kept when both
     contacts' closing directions lie within atan(mu) of their inward normals and the width is
     within [min_width, max_width], then pruned greedily for coverage. Deterministic given rng.
+
+    Every candidate's variates sit at fixed places of rng's stream (each draw is one batch of a
+    size the config fixes), so a decision that flips for one candidate on another CPU (a ray
+    that grazes an edge, a cone test at its boundary) changes that candidate alone: the others
+    keep their draws, and the kept grasps keep their candidate index as `keys`. Pruning runs in
+    candidate order, which no float decides.
     """
     if caster is None:
         caster = MeshRaycaster.from_trimesh(mesh)
@@ -187,4 +203,5 @@ def sample_antipodal(
         widths=widths[kept],
         contacts=contacts[kept],
         normals_in=normals_in[kept],
+        keys=kept.astype(np.int64),
     )

@@ -163,11 +163,57 @@ def _simplify(mesh: trimesh.Trimesh, max_faces: int) -> trimesh.Trimesh:
     return out if out.is_watertight and out.volume > 0 else mesh
 
 
+# Principal moments closer than this (relative to the largest) are one repeated moment: the
+# eigenvectors inside its eigenspace are then whatever the eigensolver's last bits make them.
+DEGENERATE_MOMENTS = 1e-9
+
+
+def principal_frame(mesh: trimesh.Trimesh) -> np.ndarray:
+    """(3, 3) rotation whose rows are the principal axes of inertia, chosen the same way on any
+    machine: largest moment first (x), then the middle one (y), z = x cross y.
+
+    An eigensolver returns each axis up to sign, and inside a repeated moment (a cylinder's, a
+    cube's) any basis; which one it returns turns on the last bits of the inertia tensor, so a
+    CPU with other SIMD kernels would get the object mirrored or spun. The sign is taken from
+    the mesh itself: the first vertex (in file order) lying at least a quarter of the object's
+    half-extent from the centre plane along the axis is put on its positive side. A repeated
+    moment's eigenspace is given the file's own axes projected into it.
+    mesh : watertight, centre of mass at the origin.
+    """
+    moments, vectors = np.linalg.eigh(mesh.moment_inertia)
+    order = np.argsort(-moments, kind="stable")
+    moments, axes = moments[order], vectors[:, order].T
+    scale = max(abs(moments[0]), 1e-300)
+    tied = [abs(moments[i] - moments[i + 1]) <= DEGENERATE_MOMENTS * scale for i in range(2)]
+    if all(tied):
+        axes = np.eye(3)
+    elif any(tied):
+        pair = [0, 1] if tied[0] else [1, 2]
+        lone = axes[2 if tied[0] else 0]
+        for reference in np.eye(3):
+            first = reference - (reference @ lone) * lone
+            if first @ first >= 0.5:
+                break
+        first /= np.linalg.norm(first)
+        axes[pair[0]], axes[pair[1]] = first, np.cross(lone, first) if tied[0] else np.cross(first, lone)
+    vertices = mesh.vertices - mesh.center_mass
+    for row in (0, 1):
+        along = vertices @ axes[row]
+        far = np.flatnonzero(np.abs(along) >= 0.25 * np.abs(along).max())[0]
+        if along[far] < 0:
+            axes[row] = -axes[row]
+    axes[2] = np.cross(axes[0], axes[1])
+    return axes
+
+
 def normalise(mesh: trimesh.Trimesh, config: IngestConfig) -> tuple[trimesh.Trimesh, float]:
-    """Centre of mass to the origin, principal axes to x, y, z, rescale by config.scale_rule."""
+    """Centre of mass to the origin, principal axes to x, y, z (`principal_frame`), rescale by
+    config.scale_rule."""
     mesh = mesh.copy()
     mesh.apply_translation(-mesh.center_mass)
-    mesh.apply_transform(mesh.principal_inertia_transform)
+    transform = np.eye(4)
+    transform[:3, :3] = principal_frame(mesh)
+    mesh.apply_transform(transform)
     mesh.apply_translation(-mesh.center_mass)
     extents = mesh.extents
     # config.validate admits these three rules only.
@@ -180,6 +226,21 @@ def normalise(mesh: trimesh.Trimesh, config: IngestConfig) -> tuple[trimesh.Trim
     return mesh, float(scale)
 
 
+def canonical_faces(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The same mesh with its faces in one order: each face rotated (winding kept) to start at
+    its lowest vertex index, the faces sorted by their indices.
+
+    trimesh's grouping (connected parts, for one) orders faces with numpy's unstable argsort,
+    whose order among ties differs between its AVX2 and AVX-512 kernels; the surface sampler
+    draws faces by index, so that order must not depend on the CPU.
+    """
+    faces = np.asarray(mesh.faces)
+    start = np.argmin(faces, axis=1)
+    rotated = faces[np.arange(len(faces))[:, None], (start[:, None] + np.arange(3)) % 3]
+    order = np.lexsort(rotated.T[::-1])
+    return trimesh.Trimesh(mesh.vertices.copy(), rotated[order], process=False)
+
+
 def prepare_mesh(path: str | Path, config: IngestConfig = IngestConfig()) -> PreparedObject:
     """Load, close, unite, normalise. Raises MeshRejected with the reason."""
     path = Path(path)
@@ -187,6 +248,7 @@ def prepare_mesh(path: str | Path, config: IngestConfig = IngestConfig()) -> Pre
     solid = make_solid(raw)
     if config.max_faces and len(solid.faces) > config.max_faces:
         solid = _simplify(solid, config.max_faces)
+    solid = canonical_faces(solid)
     mesh, scale = normalise(solid, config)
     if not np.all(np.isfinite(mesh.vertices)) or mesh.extents.min() <= 0:
         raise MeshRejected("it is flat (zero thickness along one axis)")

@@ -26,15 +26,15 @@ def stable_poses(mesh: trimesh.Trimesh, min_prob: float = 0.01, merge_angle_deg:
     merge_angle_deg : rest poses whose down directions agree within this angle (single linkage)
     are merged, probabilities summed; 0 merges nothing.
     Returns transforms : (n, 4, 4) float, object frame -> table frame, the object resting on z = 0
-    with its centre of mass above the origin; probs : (n,) float, sorted descending, each >= min_prob
-    (they sum to <= 1: poses below min_prob are dropped).
+    with its centre of mass above the origin; probs : (n,) float, sorted descending (`pose_order`),
+    each >= min_prob (they sum to <= 1: poses below min_prob are dropped).
     """
     transforms, probs = trimesh.poses.compute_stable_poses(
         mesh, center_mass=mesh.center_mass, sigma=0.0, n_samples=1, threshold=0.0
     )
     transforms = np.asarray(transforms, dtype=np.float64)
     probs = np.asarray(probs, dtype=np.float64)
-    order = np.argsort(-probs, kind="stable")
+    order = pose_order(transforms, probs)
     transforms, probs = transforms[order], probs[order]
     if merge_angle_deg > 0 and len(probs) > 1:
         transforms, probs = _merge_similar(transforms, probs, merge_angle_deg)
@@ -59,5 +59,21 @@ def _merge_similar(transforms: np.ndarray, probs: np.ndarray, angle_deg: float):
     totals = np.bincount(group, weights=probs)
     first = np.full(totals.shape, n)
     np.minimum.at(first, group, np.arange(n))
-    order = np.argsort(-totals, kind="stable")
-    return transforms[first[order]], totals[order]
+    merged = transforms[first]
+    order = pose_order(merged, totals)
+    return merged[order], totals[order]
+
+
+# A symmetric object has rest poses of equal probability whose computed values differ in the
+# last bits, differently on CPUs with other SIMD kernels: probabilities are compared to this
+# many decimals, and ties are ordered by the pose's down direction, compared to DOWN_DECIMALS.
+PROB_DECIMALS = 9
+DOWN_DECIMALS = 6
+
+
+def pose_order(transforms: np.ndarray, probs: np.ndarray) -> np.ndarray:
+    """(n,) index ordering poses by descending probability, equal probabilities (to
+    PROB_DECIMALS) by their object-frame down direction, so the order is the same on any CPU.
+    transforms : (n, 4, 4) object -> table; probs : (n,)."""
+    down = np.round(-transforms[:, 2, :3], DOWN_DECIMALS) + 0.0  # + 0.0: -0.0 sorts as 0.0
+    return np.lexsort((down[:, 2], down[:, 1], down[:, 0], -np.round(probs, PROB_DECIMALS)))

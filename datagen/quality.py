@@ -213,13 +213,10 @@ def rotation_minus_identity(rotvecs: np.ndarray) -> np.ndarray:
     return sin_term[..., None, None] * skew + cos_term[..., None, None] * (skew @ skew)
 
 
-def truncated_normal(
-    rng: np.random.Generator, mean: float, std: float, low: float, high: float, size
-) -> np.ndarray:
-    """Draws from N(mean, std^2) truncated to [low, high] by inverse CDF (one uniform each)."""
-    u = rng.random(size)
+def truncated_normal(u: np.ndarray, mean: float, std: float, low: float, high: float) -> np.ndarray:
+    """N(mean, std^2) truncated to [low, high] by inverse CDF, one draw per uniform u in [0, 1)."""
     if std == 0.0:
-        return np.full(size, float(np.clip(mean, low, high)))
+        return np.full(np.shape(u), float(np.clip(mean, low, high)))
     lo, hi = ndtr((low - mean) / std), ndtr((high - mean) / std)
     return np.clip(mean + std * ndtri(lo + u * (hi - lo)), low, high)
 
@@ -234,39 +231,87 @@ class Perturbations:
     pyramid_angle: np.ndarray | None  # (n, k, 2) radians, or None for the fixed frame
 
 
+# Standard variates behind one perturbation sample: 12 normals (grasp shift, grasp turn, object
+# turn, object shift, 3 each) and 3 uniforms (friction, the two pyramid rotations).
+NORMALS_PER_SAMPLE = 12
+UNIFORMS_PER_SAMPLE = 3
+
+
+def grasp_streams(rng: np.random.Generator, n: int) -> list[np.random.Generator]:
+    """n independent generators, one per grasp, spawned from rng: grasp i's stream depends on i
+    only, not on how many samples the other grasps draw."""
+    return rng.spawn(n)
+
+
+def draw_variates(rngs, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The next k samples' standard variates of each grasp's own stream.
+
+    rngs : n Generators, one per grasp. Returns normals (n, k, NORMALS_PER_SAMPLE) and uniforms
+    (n, k, UNIFORMS_PER_SAMPLE) in [0, 1); sample j of grasp i is the j-th draw of rngs[i], so it
+    does not depend on any other grasp or on any decision made about another grasp.
+    """
+    n = len(rngs)
+    normals = np.empty((n, k, NORMALS_PER_SAMPLE))
+    uniforms = np.empty((n, k, UNIFORMS_PER_SAMPLE))
+    for i, rng in enumerate(rngs):
+        rng.standard_normal(out=normals[i])
+        rng.random(out=uniforms[i])
+    return normals, uniforms
+
+
 def sample_perturbations(
     centers: np.ndarray,
     axes: np.ndarray,
     center_of_mass: np.ndarray,
     config: QualityConfig,
-    rng: np.random.Generator,
+    rng,
     num_samples: int | None = None,
 ) -> Perturbations:
     """num_samples (default config.num_samples) perturbed copies of n grasps, object frame.
 
-    centers : (n, 3) metres, axes : (n, 3) unit, center_of_mass : (3,) metres.
+    centers : (n, 3) metres, axes : (n, 3) unit, center_of_mass : (3,) metres; rng : one
+    Generator per grasp (`grasp_streams`), or one Generator whose draws are laid out as
+    draw_variates lays them out for a single stream.
     Each sample draws grasp centre + N(0, sigma_grasp_trans^2 I), axis rotated by
     exp(N(0, sigma_grasp_rot^2 I)), an object pose (R, t) = (exp(N(0, sigma_obj_rot^2 I)),
     N(0, sigma_obj_trans^2 I)) about the centre of mass, applied to the grasp as its inverse
     (x -> com + R^T (x - com - t)), friction N(friction_mean, friction_std^2) truncated to
     [0, friction_max], and with pyramid_rotation "random" a rotation U[0, 2 pi / num_cone_faces)
-    of each contact's friction pyramid. Draws come from rng in a fixed order.
+    of each contact's friction pyramid.
     """
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    k = config.num_samples if num_samples is None else num_samples
+    if isinstance(rng, np.random.Generator):
+        normals = rng.standard_normal((len(centers), k, NORMALS_PER_SAMPLE))
+        uniforms = rng.random((len(centers), k, UNIFORMS_PER_SAMPLE))
+    else:
+        normals, uniforms = draw_variates(rng, k)
+    return perturb(centers, axes, center_of_mass, config, normals, uniforms)
+
+
+def perturb(
+    centers: np.ndarray,
+    axes: np.ndarray,
+    center_of_mass: np.ndarray,
+    config: QualityConfig,
+    normals: np.ndarray,
+    uniforms: np.ndarray,
+) -> Perturbations:
+    """The perturbed grasps of `sample_perturbations` from their standard variates:
+    normals (n, k, 12), uniforms (n, k, 3), as `draw_variates` returns them."""
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
     axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
     com = np.asarray(center_of_mass, dtype=np.float64).reshape(3)
-    k = config.num_samples if num_samples is None else num_samples
-    shape = (len(centers), k, 3)
 
-    grasp_shift = config.sigma_grasp_trans * rng.standard_normal(shape)
-    grasp_turn = rotation_minus_identity(config.sigma_grasp_rot * rng.standard_normal(shape))
-    obj_turn = rotation_minus_identity(config.sigma_obj_rot * rng.standard_normal(shape))
-    obj_shift = config.sigma_obj_trans * rng.standard_normal(shape)
-    friction = truncated_normal(rng, config.friction_mean, config.friction_std, 0.0,
-                                config.friction_max, shape[:2])
+    grasp_shift = config.sigma_grasp_trans * normals[..., 0:3]
+    grasp_turn = rotation_minus_identity(config.sigma_grasp_rot * normals[..., 3:6])
+    obj_turn = rotation_minus_identity(config.sigma_obj_rot * normals[..., 6:9])
+    obj_shift = config.sigma_obj_trans * normals[..., 9:12]
+    friction = truncated_normal(uniforms[..., 0], config.friction_mean, config.friction_std,
+                                0.0, config.friction_max)
     pyramid = None
     if config.pyramid_rotation == "random":
-        pyramid = (2.0 * np.pi / config.num_cone_faces) * rng.random(shape[:2] + (2,))
+        pyramid = (2.0 * np.pi / config.num_cone_faces) * uniforms[..., 1:3]
 
     # The grasp in the perturbed world, then brought into the object frame by the inverse object
     # pose; written as x + (R^T - I) x so a zero perturbation reproduces the nominal grasp exactly.
@@ -368,7 +413,7 @@ def robust_labels(
     config: QualityConfig,
     max_width: float,
     finger_radius: float,
-    rng: np.random.Generator,
+    rng,
 ) -> RobustLabels:
     """Robust and nominal Ferrari-Canny epsilon of n parallel-jaw grasps on one object.
 
@@ -385,10 +430,12 @@ def robust_labels(
     evaluates rounds of config.min_samples; after each round a grasp stops once the two-sided
     config.confidence interval of its mean, mean +- z * std_err, excludes
     config.label_threshold (and at least two gripping samples were evaluated, or none of its
-    draws grips), or at config.max_samples. Every round draws for all n grasps and uses the
-    draws of the grasps still open, so a grasp's samples do not depend on when the others stop
-    and its first round equals fixed sampling with as many samples.
-    `samples` counts evaluated samples. A fixed rng seed gives fixed labels.
+    draws grips), or at config.max_samples.
+    rng : one Generator per grasp (a build keys each by its grasp, `stage_rng`), or one Generator
+    that `grasp_streams` splits. Every grasp draws from its own stream, so its samples, its
+    stopping round and its label depend on it alone: not on which other grasps are labelled in
+    the same call, nor on when they stop. A grasp's first round equals fixed sampling with as
+    many samples. `samples` counts evaluated samples. The same streams give the same labels.
     """
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
     axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
@@ -399,18 +446,21 @@ def robust_labels(
     round_size = config.min_samples if sequential else config.num_samples
     limit = config.max_samples if sequential else config.num_samples
     z = float(ndtri(0.5 + 0.5 * config.confidence))
+    rngs = grasp_streams(rng, n) if isinstance(rng, np.random.Generator) else list(rng)
+    if len(rngs) != n:
+        raise ValueError(f"robust_labels: {len(rngs)} random streams for {n} grasps")
     tally = _Tally.zeros(n)
     open_ = np.ones(n, dtype=bool)
     while open_.any():
         k = min(round_size, limit - int(tally.evaluated[open_].max()))
         per_grasp = k * config.grip_draws
-        draws = sample_perturbations(centers, axes, center_of_mass, config, rng, per_grasp)
         idx = np.flatnonzero(open_)
+        draws = sample_perturbations(centers[idx], axes[idx], center_of_mass, config,
+                                     [rngs[i] for i in idx], per_grasp)
         evaluate = np.broadcast_to(np.arange(per_grasp) < k, (len(idx), per_grasp))
         eps, grips = _epsilons_and_grips(
-            caster, draws.centers[idx].reshape(-1, 3), draws.axes[idx].reshape(-1, 3),
-            draws.friction[idx].reshape(-1), *physics,
-            pyramid_angle=None if draws.pyramid_angle is None else draws.pyramid_angle[idx],
+            caster, draws.centers.reshape(-1, 3), draws.axes.reshape(-1, 3),
+            draws.friction.reshape(-1), *physics, pyramid_angle=draws.pyramid_angle,
             evaluate=evaluate.reshape(-1),
         )
         eps, grips = eps.reshape(len(idx), per_grasp), grips.reshape(len(idx), per_grasp)
@@ -436,7 +486,7 @@ def robust_quality(
     config: QualityConfig,
     max_width: float,
     finger_radius: float,
-    rng: np.random.Generator,
+    rng,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(robust, quality) of `robust_labels`: the robust mean and the nominal epsilon, (n,) each."""
     labels = robust_labels(caster, centers, axes, center_of_mass, config, max_width,

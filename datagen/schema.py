@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-SCHEMA_VERSION = 2  # 2 added robust_samples and robust_std_err
-READABLE_VERSIONS = (1, 2)  # train and the inspection commands read these
+SCHEMA_VERSION = 3  # 2 added robust_samples and robust_std_err; 3 derives grasp_id from the candidate
+READABLE_VERSIONS = (1, 2, 3)  # train and the inspection commands read these
 MANIFEST_NAME = "manifest.json"
 SHARD_DIR = "shards"
 SHARD_PATTERN = "shard-{:05d}.h5"

@@ -149,8 +149,14 @@ class _ExpectedRows:
         self.known_objects = {o.object_id for o in manifest.objects if o.object_id is not None}
         images_per_pose = manifest.config.get("render", {}).get("images_per_pose")
         self.owners = {}  # id field -> (sorted ids, owning object of each)
+        # Schema 3 names a grasp by the sampler candidate it came from, earlier schemas by its
+        # place among the kept grasps.
+        grasps = manifest.config.get("grasps", {})
+        candidates = (grasps.get("num_surface_samples", 0) * grasps.get("num_cone_samples", 0)
+                      if manifest.schema_version >= 3 else None)
         kinds = {"pose_id": lambda oid, o: (derive_id("pose", oid, p) for p in range(o.poses)),
-                 "grasp_id": lambda oid, o: (derive_id("grasp", oid, g) for g in range(o.grasps))}
+                 "grasp_id": lambda oid, o: (derive_id("grasp", oid, g)
+                                             for g in range(candidates or o.grasps))}
         if images_per_pose:
             kinds["image_id"] = lambda oid, o: (derive_id("image", oid, p, v) for p in
                                                 range(o.poses) for v in range(images_per_pose))

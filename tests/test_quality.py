@@ -395,16 +395,16 @@ def test_sequential_sampling_stops_where_the_interval_excludes_the_threshold(cub
 
 def _by_hand(caster, centers, axes, config, i, rounds, seed):
     """Grasp i's evaluated epsilons and every draw's grip flag, recomputed from the stream."""
-    from datagen.quality import _epsilons_and_grips, sample_perturbations
+    from datagen.quality import _epsilons_and_grips, grasp_streams, sample_perturbations
 
-    rng = np.random.default_rng(seed)
+    stream = grasp_streams(np.random.default_rng(seed), len(centers))[i]
     k = config.min_samples
     per = k * config.grip_draws
     eps, grips, evaluated = [], [], []
     for _ in range(rounds):
-        d = sample_perturbations(centers, axes, np.zeros(3), config, rng, per)
-        e, g = _epsilons_and_grips(caster, d.centers[i], d.axes[i], d.friction[i], np.zeros(3),
-                                   config, 0.05, 0.01, pyramid_angle=d.pyramid_angle[i],
+        d = sample_perturbations(centers[i:i + 1], axes[i:i + 1], np.zeros(3), config, [stream], per)
+        e, g = _epsilons_and_grips(caster, d.centers[0], d.axes[0], d.friction[0], np.zeros(3),
+                                   config, 0.05, 0.01, pyramid_angle=d.pyramid_angle[0],
                                    evaluate=np.arange(per) < k)
         eps.append(e[:k]), grips.append(g), evaluated.append(g[:k])
     return np.concatenate(eps), np.concatenate(grips), np.concatenate(evaluated)
@@ -439,3 +439,21 @@ def test_one_grip_draw_is_the_plain_monte_carlo_mean(cube_grasps):
         assert labels.robust[i] == pytest.approx(eps.mean(), rel=1e-12, abs=1e-18)
         if eps.std() > 0:  # the delta-method error agrees with the plain one to O(1/n)
             assert labels.std_err[i] == pytest.approx(eps.std(ddof=1) / np.sqrt(60), rel=0.05)
+
+
+def test_a_grasps_label_does_not_depend_on_the_other_grasps(cube_grasps):
+    """Each grasp draws from its own stream: labelling a subset, or the grasps in another order,
+    gives every grasp the same samples, sample count and robust value bit for bit."""
+    caster, centers, axes = cube_grasps
+    config = _sequential(label_threshold=0.02, max_samples=40)
+    seeds = np.random.SeedSequence(7).spawn(len(centers))
+    streams = lambda index: [np.random.default_rng(seeds[i]) for i in index]  # noqa: E731
+    everything = np.arange(len(centers))
+    full = robust_labels(caster, centers, axes, np.zeros(3), config, 0.05, 0.01, streams(everything))
+    assert full.samples.max() > full.samples.min()  # some grasps needed more rounds than others
+    subset = everything[::-1][::2]
+    part = robust_labels(caster, centers[subset], axes[subset], np.zeros(3), config, 0.05, 0.01,
+                         streams(subset))
+    np.testing.assert_array_equal(part.robust, full.robust[subset])
+    np.testing.assert_array_equal(part.samples, full.samples[subset])
+    np.testing.assert_array_equal(part.std_err, full.std_err[subset])

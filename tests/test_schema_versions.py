@@ -28,9 +28,9 @@ def _as_version_1(root):
 
 
 def test_field_lists_by_version():
-    assert SCHEMA_VERSION == 2
+    assert SCHEMA_VERSION == 3
     assert set(FIELDS) - set(fields_of(1)) == {"robust_samples", "robust_std_err"}
-    assert fields_of(2) == tuple(FIELDS)
+    assert fields_of(2) == fields_of(3) == tuple(FIELDS)  # 3 changed how grasp_id is derived
 
 
 def test_train_reads_a_version_1_dataset(tmp_path):
