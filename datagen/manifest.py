@@ -17,6 +17,10 @@ from .schema import MANIFEST_NAME, READABLE_VERSIONS, SCHEMA_VERSION
 STAGES = ("ingest", "poses", "grasps", "quality", "collision", "render", "crops")
 
 
+# Manifest keys that older manifests (or builds without parts) lack.
+OPTIONAL_KEYS = ("part", "platforms")
+
+
 class DatasetError(ValueError):
     """A dataset folder is missing, incomplete or not a graspforge dataset; str says which."""
 
@@ -29,11 +33,15 @@ class ShardEntry:
     rows: int
     sha256: str
     bytes: int | None = None  # file size; None in manifests written before it was recorded
+    # earlier contents replaced by a cross-platform repair: {"sha256", "bytes", "platform"}
+    history: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         record = asdict(self)
         if self.bytes is None:  # an older manifest keeps its keys
             del record["bytes"]
+        if not self.history:
+            del record["history"]
         return record
 
 
@@ -53,6 +61,8 @@ class ObjectSummary:
     positive_rate: float | None = None  # None without datapoints
     seconds: float = 0.0  # wall time of the whole object
     stage_seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
+    platform: str | None = None  # key into the manifest's `platforms`: where its rows were made
+    node: str | None = None  # host name of the machine that computed it
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -83,6 +93,9 @@ class Manifest:
     shards: list[ShardEntry] = field(default_factory=list)
     totals: dict = field(default_factory=dict)
     part: tuple[int, int] | None = None  # (I, N) of `build --part I/N`; written only when set
+    # platform key -> datagen.machine.platform_record() of every machine that computed objects
+    # (absent from manifests written before it was recorded)
+    platforms: dict[str, dict] = field(default_factory=dict)
 
     def mesh_names(self) -> list[str]:
         """`meshes` relative to the --meshes folder, also for manifests that hold full paths."""
@@ -117,7 +130,7 @@ class Manifest:
     def from_dict(cls, record: dict) -> Manifest:
         """The manifest of a JSON object; ValueError or TypeError if it is not a whole one."""
         names = [f.name for f in fields(cls)]
-        missing = [name for name in names if name not in record and name != "part"]
+        missing = [name for name in names if name not in record and name not in OPTIONAL_KEYS]
         unknown = sorted(set(record) - set(names))
         if missing or unknown:
             raise ValueError(f"missing keys {missing}, unknown keys {unknown}")

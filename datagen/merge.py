@@ -214,8 +214,9 @@ def merge_parts(out: str | Path, part_dirs: list[str | Path], allow_partial: boo
         for reader in readers.values():
             reader.close()
 
+    platforms = {key: record for p in parts for key, record in p.manifest.platforms.items()}
     manifest = replace(base, part=None, meshes=meshes, complete=True, cursor=(len(meshes), 0),
-                       objects=objects, shards=writer.entries)
+                       objects=objects, shards=writer.entries, platforms=platforms)
     manifest.update_totals()
     manifest.write(out)
     progress.unlink()

@@ -46,6 +46,8 @@ class Report:
     shards: list[ShardCheck] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)  # dataset-wide: counts, an unfinished build
     warnings: list[str] = field(default_factory=list)  # harmless: files the manifest does not list
+    # where the objects' rows were computed: {"key", "objects", "nodes", "record"} per platform
+    platforms: list[dict] = field(default_factory=list)
     seconds: float = 0.0
 
     @property
@@ -61,7 +63,7 @@ class Report:
         return {"dataset": self.dataset, "ok": self.ok, "schema_version": self.schema_version,
                 "complete": self.complete, "rows": self.rows, "damaged": self.damaged,
                 "shards": [asdict(s) for s in self.shards], "problems": self.problems,
-                "warnings": self.warnings, "seconds": self.seconds}
+                "warnings": self.warnings, "platforms": self.platforms, "seconds": self.seconds}
 
 
 def shard_damage(folder: str | Path, entry: ShardEntry) -> str | None:
@@ -109,6 +111,7 @@ def verify_dataset(path: str | Path, progress: bool = False, contents: bool = Tr
         offset += entry.rows
 
     report.problems.extend(_dataset_problems(manifest))
+    report.platforms = platforms_of(manifest)
     listed = {entry.file for entry in manifest.shards}
     for extra in sorted((folder / SHARD_DIR).glob("*")):
         if f"{SHARD_DIR}/{extra.name}" not in listed:
@@ -251,12 +254,34 @@ def _shard_contents(path: Path, entry: ShardEntry, manifest: Manifest,
     return problems
 
 
+def platforms_of(manifest: Manifest) -> list[dict]:
+    """Each platform that computed objects of the dataset, with its object count and nodes."""
+    found: dict[str, dict] = {}
+    for o in manifest.objects:
+        if o.platform is None:
+            continue
+        entry = found.setdefault(o.platform, {"key": o.platform, "objects": 0, "nodes": [],
+                                              "record": manifest.platforms.get(o.platform)})
+        entry["objects"] += 1
+        if o.node and o.node not in entry["nodes"]:
+            entry["nodes"].append(o.node)
+    return list(found.values())
+
+
 def format_report(report: Report) -> str:
-    """One line per damaged or missing shard and per dataset-wide problem, then a summary."""
+    """One line per damaged or missing shard and per dataset-wide problem, the platforms that
+    built it, then a summary."""
+    from .machine import describe
+
     lines = [f"{s.file}: {s.status}" + (f": {'; '.join(s.problems)}" if s.problems else "")
              for s in report.shards if s.status != "ok"]
     lines += [f"dataset: {problem}" for problem in report.problems]
     lines += [f"warning: {warning}" for warning in report.warnings]
+    for p in report.platforms:
+        where = describe(p["record"]) if p["record"] else "not recorded"
+        nodes = f" on {', '.join(p['nodes'])}" if p["nodes"] else ""
+        lines.append(f"built on platform {p['key']}: {where}; {p['objects']} "
+                     f"object{'' if p['objects'] == 1 else 's'}{nodes}")
     total = len(report.shards)
     if report.ok:
         lines.append(f"{report.dataset}: {total} shard{'' if total == 1 else 's'}, "

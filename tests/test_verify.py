@@ -17,14 +17,28 @@ from datagen.cli import main
 from datagen.config import from_dict
 from datagen.manifest import Manifest
 from datagen.schema import ADDED_IN
+from datagen.seeding import derive_id
 from datagen.shards import file_sha256, read_manifest
 from datagen.verify import verify_dataset
 
-# 150 rows per shard: bread (150 rows) fills shard 0, duck (93) and the first 57 rows of jenga
-# (126) make shard 1, the rest of jenga is shard 2 (broken.obj is skipped).
+# 100 rows per shard; the three meshes give some 350 rows (broken.obj is skipped), so 3 or more
+# shards. How many rows each object gives depends on the CPU's floating-point kernels, so the
+# expectations below come from the manifest of the build itself (`objects_in_shard`).
 SMALL = {"render": {"images_per_pose": 3}, "grasps": {"target_num_grasps": 25},
-         "shards": {"rows_per_shard": 150}}
+         "shards": {"rows_per_shard": 100}}
 SHARD_1 = "shards/shard-00001.h5"
+
+
+def objects_in_shard(manifest: dict, index: int) -> list[str]:
+    """The mesh files whose rows shard `index` holds, in order, from the manifest's counts."""
+    start = sum(entry["rows"] for entry in manifest["shards"][:index])
+    stop = start + manifest["shards"][index]["rows"]
+    files, offset = [], 0
+    for o in manifest["objects"]:
+        if o["datapoints"] and offset < stop and offset + o["datapoints"] > start:
+            files.append(o["file"])
+        offset += o["datapoints"] or 0
+    return files
 
 
 @pytest.fixture(scope="module")
@@ -81,9 +95,12 @@ def test_clean_dataset_verifies(reference, capsys):
     report = verify_dataset(reference)
     assert report.ok and report.damaged == [] and report.problems == []
     assert [s.file for s in report.shards] == [e["file"] for e in manifest["shards"]]
-    assert report.rows == manifest["totals"]["datapoints"] == 369
+    rows = sum(o["datapoints"] or 0 for o in manifest["objects"])
+    assert len(manifest["shards"]) >= 3
+    assert report.rows == manifest["totals"]["datapoints"] == rows
     assert main(["verify", str(reference), "--quiet"]) == 0
-    assert "3 shards, 369 datapoints, schema 2: every shard matches" in capsys.readouterr().out
+    assert (f"{len(manifest['shards'])} shards, {rows} datapoints, schema 3: every shard matches"
+            in capsys.readouterr().out)
 
 
 def test_manifest_records_mesh_files_relative_to_the_meshes_folder(reference):
@@ -103,22 +120,23 @@ def test_damaged_shard_is_named_then_rebuilt_byte_identical(meshes, reference, c
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith(f"{SHARD_1}: {status}")
     assert not any(line.startswith(("shards/shard-00000", "shards/shard-00002")) for line in lines)
-    assert "1 of 3 shards damaged or missing" in lines[-1]
+    shards = read_manifest(reference)["shards"]
+    assert f"1 of {len(shards)} shards damaged or missing" in lines[-1]
     assert main(["verify", str(copy), "--json"]) == 1
     report = json.loads(capsys.readouterr().out)
     assert report["ok"] is False and report["damaged"] == [SHARD_1]
-    assert [s["status"] for s in report["shards"]] == ["ok", status, "ok"]
+    assert [s["status"] for s in report["shards"]] == ["ok", status] + ["ok"] * (len(shards) - 2)
 
     # The rerun rebuilds exactly the objects whose rows shard 1 holds.
     staged = []
     stage = datagen.build._stage_object
     monkeypatch.setattr(datagen.build, "_stage_object",
                         lambda path, *args: (staged.append(Path(path).name), stage(path, *args)))
-    untouched = {name: (copy / name).stat().st_mtime_ns
-                 for name in ("shards/shard-00000.h5", "shards/shard-00002.h5")}
+    untouched = {e["file"]: (copy / e["file"]).stat().st_mtime_ns for e in shards
+                 if e["file"] != SHARD_1}
     run = BuildRun()
     build_dataset(meshes, copy, from_dict(SMALL), workers=1, progress=False, run=run)
-    assert staged == ["duck.obj", "jenga.obj"]
+    assert staged == objects_in_shard(read_manifest(reference), 1)
     assert run.shards_repaired == [SHARD_1] and run.objects_built == 0
     assert _sha256(copy / SHARD_1) == original
     assert {name: (copy / name).stat().st_mtime_ns for name in untouched} == untouched
@@ -132,7 +150,7 @@ def test_every_shard_gone_is_rebuilt(meshes, reference, copy):
     assert verify_dataset(copy).damaged == [e["file"] for e in read_manifest(reference)["shards"]]
     run = BuildRun()
     build_dataset(meshes, copy, from_dict(SMALL), workers=2, progress=False, run=run)
-    assert len(run.shards_repaired) == 3
+    assert len(run.shards_repaired) == len(read_manifest(reference)["shards"])
     for entry in read_manifest(reference)["shards"]:
         assert _sha256(copy / entry["file"]) == _sha256(reference / entry["file"])
 
@@ -144,7 +162,8 @@ def test_cli_resume_reports_nothing_left_or_the_repair(meshes, copy, tmp_path, c
                "--workers", "1"]
     assert main(command) == 0
     out = capsys.readouterr().out
-    assert f"nothing left to do: {copy} is complete and its 3 shards match" in out
+    shards = len(read_manifest(copy)["shards"])
+    assert f"nothing left to do: {copy} is complete and its {shards} shards match" in out
     assert "datapoints/s" not in out
     _flip_byte(copy / "shards/shard-00002.h5")
     assert main(command) == 0
@@ -207,16 +226,20 @@ def test_nan_values_are_found(copy):
 
 def test_ids_and_labels_are_checked_against_the_manifest(copy):
     def scramble(rows):
-        rows["object_id"][0] = rows["object_id"][-1]  # a duck row claims to be jenga's
+        rows["object_id"][0] = other  # a row claims to be another object's
         rows["pose_id"][5] = 12345
         rows["label"][[1, 2]] ^= 1
 
+    manifest = read_manifest(copy)
+    first = objects_in_shard(manifest, 1)[0]
+    other = next(o["object_id"] for o in manifest["objects"]
+                 if o["datapoints"] and o["file"] != first)
     _rewrite_shard(copy, 1, scramble)
     problems = verify_dataset(copy).shards[1].problems
     assert problems == [
         "label: 2 rows disagree with robust_quality > 0.002",
         "object_id: 1 rows (first: row 0) are not the object the manifest lists at that row",
-        # Row 0's pose, grasp and image belong to duck, not to the object it now claims.
+        # Row 0's pose, grasp and image belong to its own object, not to the one it now claims.
         "pose_id: 2 rows carry an id that their object does not have",
         "grasp_id: 1 rows carry an id that their object does not have",
         "image_id: 1 rows carry an id that their object does not have",
@@ -230,8 +253,26 @@ def test_wrong_fields_are_named(copy):
 
     _rewrite_shard(copy, 2, reshape)
     problems = verify_dataset(copy).shards[2].problems
+    n = read_manifest(copy)["shards"][2]["rows"]
     assert problems[0] == "missing fields robust_std_err"
-    assert problems[1].startswith("hand_pose: float32 (69, 6), expected float32 (69, 7)")
+    assert problems[1].startswith(f"hand_pose: float32 ({n}, 6), expected float32 ({n}, 7)")
+
+
+def _positional_grasp_ids(folder: Path, record: dict) -> dict[int, int]:
+    """Each schema-3 grasp id of the dataset -> the id schema 1 and 2 gave the same grasp:
+    derive_id("grasp", object, place of the grasp among the object's grasps, by candidate)."""
+    grasps = record["config"]["grasps"]
+    candidates = grasps["num_surface_samples"] * grasps["num_cone_samples"]
+    seen = set()
+    for entry in record["shards"]:
+        with h5py.File(folder / entry["file"], "r") as f:
+            seen.update(zip(f["object_id"][()].tolist(), f["grasp_id"][()].tolist()))
+    renamed = {}
+    for oid in {oid for oid, _ in seen}:
+        keys = {derive_id("grasp", oid, k): k for k in range(candidates)}
+        mine = sorted((keys[g], g) for o, g in seen if o == oid)
+        renamed.update({g: derive_id("grasp", oid, place) for place, (_, g) in enumerate(mine)})
+    return renamed
 
 
 def test_schema_1_dataset_verifies(copy):
@@ -239,13 +280,23 @@ def test_schema_1_dataset_verifies(copy):
     record = json.loads((copy / "manifest.json").read_text())
     record["schema_version"] = 1
     (copy / "manifest.json").write_text(json.dumps(record))
-    for index in range(3):
-        _rewrite_shard(copy, index, lambda rows: [rows.pop(name) for name in ADDED_IN], version=1)
+    # Schema 1 and 2 named a grasp by its place among the object's kept grasps (schema 3: by
+    # its sampler candidate), so the ids are renamed too.
+    positional = _positional_grasp_ids(copy, record)
+
+    def as_schema_1(rows):
+        for name in ADDED_IN:
+            rows.pop(name)
+        rows["grasp_id"] = np.array([positional[g] for g in rows["grasp_id"]], dtype=np.int64)
+
+    for index in range(len(record["shards"])):
+        _rewrite_shard(copy, index, as_schema_1, version=1)
     report = verify_dataset(copy)
     assert report.schema_version == 1 and report.ok, report.to_dict()
     # A schema-2 field in a schema-1 dataset, or a shard that says schema 2, is not what the
     # manifest says.
-    _rewrite_shard(copy, 0, lambda rows: rows.update(robust_samples=np.zeros(150, np.int32)),
+    n = record["shards"][0]["rows"]
+    _rewrite_shard(copy, 0, lambda rows: rows.update(robust_samples=np.zeros(n, np.int32)),
                    version=2)
     assert verify_dataset(copy).shards[0].problems == [
         "attrs schema_version is 2, the manifest's is 1",
@@ -260,11 +311,21 @@ def test_verify_refuses_a_folder_without_manifest(tmp_path, capsys):
 
 def test_damaged_shard_of_an_interrupted_build_is_rebuilt_on_resume(meshes, tmp_path,
                                                                     monkeypatch):
-    """100 rows per shard: shard 0 is bread's first 100 rows, shard 1 bread's last 50 and duck's
-    first 50; the build stops before jenga, so the cursor is at duck, row 50."""
-    config = from_dict({**SMALL, "shards": {"rows_per_shard": 100}})
+    """A build stopped before jenga (the last mesh) has written the full shards of bread's and
+    duck's rows; the cursor points into the object whose rows did not all fit. A damaged shard
+    of it is rebuilt on resume from the objects whose rows it holds."""
     whole = tmp_path / "whole"
-    build_dataset(meshes, whole, config, workers=1, progress=False)
+    for size in (100, 97):  # 97 only where bread's and duck's rows fill whole shards of 100
+        config = from_dict({**SMALL, "shards": {"rows_per_shard": size}})
+        shutil.rmtree(whole, ignore_errors=True)
+        build_dataset(meshes, whole, config, workers=1, progress=False)
+        complete = read_manifest(whole)
+        counts = [o["datapoints"] or 0 for o in complete["objects"]]  # bread, broken, duck, jenga
+        if (counts[0] + counts[2]) % size:
+            break
+    written = (counts[0] + counts[2]) // size * size
+    assert written >= 2 * size and counts[0] < written, "the test needs two shards before jenga"
+    cursor = (2, written - counts[0])  # in duck, which did not fit whole
     out = tmp_path / "data"
     stage = datagen.build._stage_object
 
@@ -277,8 +338,8 @@ def test_damaged_shard_of_an_interrupted_build_is_rebuilt_on_resume(meshes, tmp_
     with pytest.raises(KeyboardInterrupt):
         build_dataset(meshes, out, config, workers=1, progress=False)
     manifest = read_manifest(out)
-    assert manifest["cursor"] == {"object": 2, "row": 50}
-    assert [e["rows"] for e in manifest["shards"]] == [100, 100]
+    assert manifest["cursor"] == {"object": cursor[0], "row": cursor[1]}
+    assert [e["rows"] for e in manifest["shards"]] == [size] * (written // size)
     report = verify_dataset(out)
     assert report.damaged == [] and report.problems[0].startswith("the build is unfinished")
 
@@ -289,11 +350,13 @@ def test_damaged_shard_of_an_interrupted_build_is_rebuilt_on_resume(meshes, tmp_
                         lambda path, *args: (staged.append(Path(path).name), stage(path, *args)))
     run = BuildRun()
     build_dataset(meshes, out, config, workers=1, progress=False, run=run)
-    # bread for shard 1 (duck's staging file, whole, is left from the interrupted run), then
-    # jenga to finish.
-    assert staged == ["bread.stl", "jenga.obj"]
-    assert run.shards_repaired == [SHARD_1] and run.objects_built == 2  # duck and jenga
-    assert read_manifest(out)["shards"] == read_manifest(whole)["shards"]
+    # The objects of shard 1 but the cursor's (whose staging file, whole, is left from the
+    # interrupted run), then jenga to finish.
+    cursor_file = complete["objects"][cursor[0]]["file"]
+    assert staged == [f for f in objects_in_shard(complete, 1) if f != cursor_file] + ["jenga.obj"]
+    assert run.shards_repaired == [SHARD_1]
+    assert run.objects_built == 2  # duck (read back from staging) and jenga
+    assert read_manifest(out)["shards"] == complete["shards"]
     assert verify_dataset(out).ok
 
 
