@@ -22,6 +22,7 @@ import argparse
 import os
 import resource
 import shutil
+import sys
 import tempfile
 import threading
 import time
@@ -70,7 +71,8 @@ def _ray_cluster(args):
     if args.address:
         yield args.address, None
         return
-    from datagen.executors import local_ray_nodes
+    sys.path.insert(0, str(REPO / "tests"))  # the local Ray cluster of tests/test_ray.py
+    from ray_cluster import local_ray_nodes
 
     with local_ray_nodes(count=args.ray_nodes, cpus_per_node=1) as (address, nodes):
         yield address, {node.pid for node in nodes}

@@ -37,7 +37,7 @@ EIGHT_MESHES = ("bread.stl", "can.stl", "domino.obj", "duck.obj", "jenga.obj", "
 @pytest.fixture(scope="module")
 def cluster():
     """(address, [head node, worker node]) of a 1-CPU head and a 1-CPU worker on 127.0.0.1."""
-    from datagen.executors import local_ray_nodes
+    from ray_cluster import local_ray_nodes
 
     with local_ray_nodes(count=2, cpus_per_node=1, object_store_mb=100) as (address, nodes):
         yield address, nodes
