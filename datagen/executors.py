@@ -31,7 +31,10 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
+from .config import BuildConfig
 from .manifest import ObjectSummary
+from .pipeline import BuildError, library_versions, object_datapoints
+from .staging import STAGING, read_staged, write_staged
 
 # A Ray task whose worker process or node dies is run again, up to this many times, on any node.
 # Errors raised by the pipeline itself are not retried: they would fail again the same way.
@@ -57,8 +60,6 @@ def results_in_order(executor, jobs: Iterable[ObjectJob]) -> Iterator[tuple[Obje
     A job whose staging file exists already (from an interrupted build) is read, not computed.
     At most `executor.window` jobs are in flight: the next one is submitted as each is read.
     """
-    from .build import _read_staged
-
     jobs = iter(jobs)
     pending: deque = deque()
 
@@ -73,7 +74,12 @@ def results_in_order(executor, jobs: Iterable[ObjectJob]) -> Iterator[tuple[Obje
         job, handle = pending.popleft()
         result = None if handle is None else executor.result(job, handle)
         submit_next()
-        yield result if result is not None else _read_staged(job.staging)
+        yield result if result is not None else read_staged(job.staging)
+
+
+def stage_object(path: str, config: BuildConfig, staging: str) -> None:
+    """Local worker: process one object and write its summary and rows to the staging file."""
+    write_staged(staging, *object_datapoints(path, config))
 
 
 class LocalProcesses:
@@ -86,18 +92,14 @@ class LocalProcesses:
         self.pool = ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
 
     def submit(self, job: ObjectJob):
-        from .build import _stage_object
-
         if self.pool is None:
             return job  # computed in result(), in this process
-        return self.pool.submit(_stage_object, str(job.mesh), self.config, str(job.staging))
+        return self.pool.submit(stage_object, str(job.mesh), self.config, str(job.staging))
 
     def result(self, job: ObjectJob, handle) -> None:
         """Wait for the job; its rows are then in its staging file (returns None)."""
-        from .build import _stage_object
-
         if self.pool is None:
-            _stage_object(str(job.mesh), self.config, str(job.staging))
+            stage_object(str(job.mesh), self.config, str(job.staging))
         else:
             handle.result()
 
@@ -107,8 +109,6 @@ class LocalProcesses:
 
 
 def _import_ray():
-    from .build import BuildError
-
     try:
         import ray
     except ImportError:
@@ -122,9 +122,8 @@ def _software() -> dict:
     """graspforge's version and those of the libraries the rows depend on (as in the manifest;
     not Python's, whose minor version Ray itself requires to be the same on every node)."""
     from . import __version__
-    from .build import _versions
 
-    libraries = {k: v for k, v in _versions().items() if k != "python"}
+    libraries = {k: v for k, v in library_versions().items() if k != "python"}
     return {"graspforge": __version__, **libraries}
 
 
@@ -135,8 +134,6 @@ def _ray_object(mesh_name: str, mesh_bytes: bytes, driver_path: str, config, sta
     Writes the staging file and returns None when this node sees the driver's output folder
     (`token` exists); returns (summary as a dict, rows or None) otherwise.
     """
-    from .build import BuildError, _write_staged, object_datapoints
-
     here = _software()
     different = {k: (v, here.get(k)) for k, v in software.items() if here.get(k) != v}
     if different:
@@ -151,7 +148,7 @@ def _ray_object(mesh_name: str, mesh_bytes: bytes, driver_path: str, config, sta
     if summary.reason:  # a reader's error message may quote the path it read
         summary.reason = summary.reason.replace(str(path), driver_path)
     if os.path.exists(token):
-        _write_staged(staging, summary, rows)
+        write_staged(staging, summary, rows)
         return None
     return summary.to_dict(), rows
 
@@ -161,8 +158,6 @@ class RayTasks:
     instance started here with `workers` CPUs when address is None)."""
 
     def __init__(self, config, out: Path, address: str | None, workers: int):
-        from .build import STAGING
-
         ray = self.ray = _import_ray()
         # The workers' output goes to the Ray logs of their node, not over the progress bar.
         quiet = {"log_to_driver": False, "logging_level": logging.WARNING}
@@ -184,8 +179,6 @@ class RayTasks:
 
     def result(self, job: ObjectJob, handle) -> tuple[ObjectSummary, Rows | None] | None:
         """The object's (summary, rows), or None when the task wrote its staging file."""
-        from .build import BuildError, _write_staged
-
         ray = self.ray
         try:
             returned = ray.get(handle)
@@ -202,7 +195,7 @@ class RayTasks:
         if returned is None:
             return None
         summary, rows = ObjectSummary.from_dict(returned[0]), returned[1]
-        _write_staged(job.staging, summary, rows)
+        write_staged(job.staging, summary, rows)
         return summary, rows
 
     def close(self) -> None:
@@ -213,8 +206,6 @@ class RayTasks:
 
 def check_executor(kind: str, address: str | None, workers: int | None) -> None:
     """Raise BuildError unless the executor flags fit together (and Ray is there for "ray")."""
-    from .build import BuildError
-
     if kind not in ("local", "ray"):
         raise BuildError(f"--executor {kind}: give local or ray.")
     if kind == "local" and address is not None:
@@ -230,8 +221,6 @@ def check_executor(kind: str, address: str | None, workers: int | None) -> None:
 
 def _check_reachable(address: str) -> None:
     """Raise BuildError unless something listens at HOST:PORT (ray.init would wait for minutes)."""
-    from .build import BuildError
-
     host, _, port = address.rpartition(":")
     if not (host and port.isdigit()):
         raise BuildError(f"--address {address}: give the head node's HOST:PORT, as printed by "

@@ -7,10 +7,11 @@ import sys
 
 import pytest
 
-from datagen.build import BuildError, _write_staged, build_dataset
+from datagen.build import BuildError, build_dataset
 from datagen.config import from_dict
 from datagen.executors import ObjectJob, check_executor, results_in_order
 from datagen.manifest import ObjectSummary
+from datagen.staging import write_staged
 
 
 class RecordingExecutor:
@@ -48,7 +49,7 @@ def test_results_in_mesh_order_with_at_most_window_in_flight(tmp_path):
 
 def test_staged_objects_are_read_not_computed(tmp_path):
     jobs = [ObjectJob(tmp_path / f"{i}.obj", tmp_path / f"staged-{i}.h5") for i in range(4)]
-    _write_staged(jobs[1].staging, ObjectSummary(name="1", file="1.obj", reason="staged"), None)
+    write_staged(jobs[1].staging, ObjectSummary(name="1", file="1.obj", reason="staged"), None)
     executor = RecordingExecutor(window=2)
     results = list(results_in_order(executor, jobs))
     assert executor.submitted == [0, 2, 3]

@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagen.build import build_dataset, object_datapoints
+from datagen.build import build_dataset
 from datagen.config import from_dict
+from datagen.pipeline import object_datapoints
 from datagen.schema import FIELDS
 from datagen.shards import file_sha256, read_manifest
 

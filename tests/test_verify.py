@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import datagen.build
+import datagen.executors
 from datagen.build import BuildRun, build_dataset
 from datagen.cli import main
 from datagen.config import from_dict
@@ -111,8 +112,8 @@ def test_damaged_shard_is_named_then_rebuilt_byte_identical(meshes, reference, c
 
     # The rerun rebuilds exactly the objects whose rows shard 1 holds.
     staged = []
-    stage = datagen.build._stage_object
-    monkeypatch.setattr(datagen.build, "_stage_object",
+    stage = datagen.executors.stage_object
+    monkeypatch.setattr(datagen.executors, "stage_object",
                         lambda path, *args: (staged.append(Path(path).name), stage(path, *args)))
     untouched = {name: (copy / name).stat().st_mtime_ns
                  for name in ("shards/shard-00000.h5", "shards/shard-00002.h5")}
@@ -266,14 +267,14 @@ def test_damaged_shard_of_an_interrupted_build_is_rebuilt_on_resume(meshes, tmp_
     whole = tmp_path / "whole"
     build_dataset(meshes, whole, config, workers=1, progress=False)
     out = tmp_path / "data"
-    stage = datagen.build._stage_object
+    stage = datagen.executors.stage_object
 
     def stop_at_jenga(path, *args):
         if Path(path).name == "jenga.obj":
             raise KeyboardInterrupt
         stage(path, *args)
 
-    monkeypatch.setattr(datagen.build, "_stage_object", stop_at_jenga)
+    monkeypatch.setattr(datagen.executors, "stage_object", stop_at_jenga)
     with pytest.raises(KeyboardInterrupt):
         build_dataset(meshes, out, config, workers=1, progress=False)
     manifest = read_manifest(out)
@@ -285,7 +286,7 @@ def test_damaged_shard_of_an_interrupted_build_is_rebuilt_on_resume(meshes, tmp_
     _flip_byte(out / SHARD_1)
     assert verify_dataset(out).damaged == [SHARD_1]
     staged = []
-    monkeypatch.setattr(datagen.build, "_stage_object",
+    monkeypatch.setattr(datagen.executors, "stage_object",
                         lambda path, *args: (staged.append(Path(path).name), stage(path, *args)))
     run = BuildRun()
     build_dataset(meshes, out, config, workers=1, progress=False, run=run)

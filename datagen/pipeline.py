@@ -1,0 +1,196 @@
+"""One object through the pipeline: a mesh file in, its datapoints (every schema field) out.
+
+`object_datapoints` is what a worker of `datagen build` runs for each object, whatever executor
+it runs on (datagen/executors.py). An object's rows depend only on its mesh file, the config and
+the seed, and on the package versions `library_versions` lists (the manifest records them, and
+every Ray node is checked against the driver's).
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from .config import BuildConfig
+from .manifest import ObjectSummary
+from .schema import FIELDS
+from .seeding import derive_id, stage_rng
+
+RENDER_BATCH = 10  # images rendered per batched ray cast (memory: 10 x H x W float32)
+
+
+class BuildError(RuntimeError):
+    """The build cannot proceed for a reason the user can fix; str says how."""
+
+
+class ObjectSkipped(Exception):
+    """The mesh was read but yields no datapoints; str says why (the summary's reason)."""
+
+
+@contextmanager
+def timed(stage: str, seconds: dict[str, float]) -> Iterator[None]:
+    """Add the wall time of the block to seconds[stage], also when the block raises."""
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        seconds[stage] += time.perf_counter() - start
+
+
+def library_versions() -> dict:
+    """Python's version and those of the libraries an object's rows depend on (the manifest's
+    `versions`)."""
+    import h5py
+    import open3d
+    import scipy
+    import trimesh
+
+    return {"python": platform.python_version(), "numpy": np.__version__,
+            "scipy": scipy.__version__, "trimesh": trimesh.__version__,
+            "open3d": open3d.__version__, "h5py": h5py.__version__}
+
+
+def object_datapoints(path: str | Path,
+                      config: BuildConfig) -> tuple[ObjectSummary, dict[str, np.ndarray] | None]:
+    """Run one mesh through the pipeline.
+
+    Returns (summary, rows: every schema field or None). A mesh that is rejected or yields no
+    datapoints gives a summary with status "skipped" and its reason; either way the summary
+    holds the seconds spent, per stage in `stage_seconds`.
+    """
+    from .ingest import MeshRejected
+
+    path = Path(path)
+    summary = ObjectSummary(name=path.stem, file=str(path))
+    start = time.perf_counter()
+    try:
+        rows = _object_rows(path, config, summary)
+    except (MeshRejected, ObjectSkipped) as exc:
+        rows, summary.reason = None, str(exc)
+    summary.seconds = time.perf_counter() - start
+    if rows is not None:
+        summary.status = "ok"
+        summary.datapoints = int(len(rows["label"]))
+        summary.positives = int(rows["label"].sum())
+        summary.positive_rate = summary.positives / summary.datapoints
+    return summary, rows
+
+
+def _object_rows(path: Path, config: BuildConfig, summary: ObjectSummary) -> dict[str, np.ndarray]:
+    """The datapoints of one mesh; fills in the summary's ids, counts and stage times as it goes
+    and raises MeshRejected or ObjectSkipped when the mesh yields none."""
+    from .collision import CollisionChecker
+    from .crops import crop_grasps
+    from .grasps import sample_antipodal
+    from .ingest import prepare_mesh
+    from .poses import stable_poses
+    from .quality import grasp_epsilons, robust_labels
+    from .raycast import MeshRaycaster
+    from .render import render_depth_batch, sample_cameras
+
+    times = summary.stage_seconds
+    with timed("ingest", times):
+        obj = prepare_mesh(path, config.ingest)
+    summary.object_id = obj.object_id
+    oid, seed = obj.object_id, config.seed
+
+    with timed("poses", times):
+        transforms, _ = stable_poses(obj.mesh, config.poses.min_prob,
+                                     config.poses.merge_angle_deg)
+    if len(transforms) == 0:
+        raise ObjectSkipped(
+            f"no stable pose has probability >= poses.min_prob ({config.poses.min_prob}): a "
+            "round object spreads its rest probability over many small facets; raise "
+            "poses.merge_angle_deg or lower poses.min_prob in the config to keep it"
+        )
+
+    with timed("grasps", times):
+        caster = MeshRaycaster.from_trimesh(obj.mesh)
+        grasps = sample_antipodal(obj.mesh, config.gripper, stage_rng(seed, oid, "grasps"),
+                                  config.grasps, caster)
+    summary.poses, summary.grasps = len(transforms), len(grasps)
+    if len(grasps) == 0:
+        raise ObjectSkipped("no antipodal grasp fits the gripper (the object may be too large)")
+
+    with timed("collision", times):
+        checker = CollisionChecker(obj.mesh, config.gripper, config.grasps)
+        checks = [checker.check_pose(grasps, T_pose) for T_pose in transforms]
+
+    # Robust labels only for grasps that are collision-free in some pose: a colliding row's
+    # robust quality is 0 whatever its perturbations give.
+    with timed("quality", times):
+        physics = (obj.center_of_mass, config.quality, config.gripper.max_width,
+                   config.gripper.finger_radius)
+        quality = grasp_epsilons(caster, grasps.centers, grasps.axes,
+                                 config.quality.friction_coef, *physics)
+        labelled = np.flatnonzero(np.any([free for _, free in checks], axis=0))
+        robust = np.zeros(len(grasps))
+        samples = np.zeros(len(grasps), dtype=np.int32)
+        std_err = np.zeros(len(grasps))
+        if len(labelled):
+            labels = robust_labels(caster, grasps.centers[labelled], grasps.axes[labelled],
+                                   *physics, stage_rng(seed, oid, "quality"))
+            robust[labelled], samples[labelled] = labels.robust, labels.samples
+            std_err[labelled] = labels.std_err
+
+    grasp_ids = np.array([derive_id("grasp", oid, g) for g in range(len(grasps))], dtype=np.int64)
+    render, crops = config.render, config.crops
+    threshold = config.quality.label_threshold
+    chunks = []
+    for pose_index, (T_pose, (aligned, collision_free)) in enumerate(zip(transforms, checks)):
+        keep = np.flatnonzero(aligned)
+        if len(keep) == 0:
+            continue
+        free = collision_free[keep]
+        # Labels from the stored float32 values, so that label == (robust_quality > threshold).
+        pose_robust = np.where(free, robust[keep], 0.0).astype(np.float32)
+        pose_std_err = np.where(free, std_err[keep], 0.0).astype(np.float32)
+        pose_id = derive_id("pose", oid, pose_index)
+        cam_poses, intrinsics, offsets = sample_cameras(
+            stage_rng(seed, oid, f"render/{pose_index}"), render.images_per_pose, render
+        )
+        # The table is the same everywhere, so moving the object by an offset on it is moving
+        # the camera by minus the offset: every image of a pose then shares one object transform.
+        cam_poses = cam_poses.copy()
+        cam_poses[:, :2, 3] -= offsets
+        centers = grasps.centers[keep] @ T_pose[:3, :3].T + T_pose[:3, 3]
+        axes = grasps.axes[keep] @ T_pose[:3, :3].T
+        k = len(keep)
+        for batch in range(0, render.images_per_pose, RENDER_BATCH):
+            views = range(batch, min(batch + RENDER_BATCH, render.images_per_pose))
+            with timed("render", times):
+                depths = render_depth_batch(caster, T_pose, cam_poses[views.start:views.stop],
+                                            intrinsics[views.start:views.stop], render.height,
+                                            render.width, bounds=obj.mesh.bounds)
+            for view, depth in zip(views, depths):
+                with timed("crops", times):
+                    images, grasp_depth, hand_pose = crop_grasps(
+                        depth, intrinsics[view], cam_poses[view], centers, axes,
+                        config.gripper.max_width, crops.crop_size, crops.out_size,
+                    )
+                chunks.append({
+                    "depth_ims": images.astype(np.float32),
+                    "grasp_depth": grasp_depth.astype(np.float32),
+                    "robust_quality": pose_robust,
+                    "robust_samples": samples[keep],
+                    "robust_std_err": pose_std_err,
+                    "quality": quality[keep].astype(np.float32),
+                    "label": (pose_robust > threshold).astype(np.uint8),
+                    "collision_free": free.astype(bool),
+                    "object_id": np.full(k, oid, dtype=np.int64),
+                    "pose_id": np.full(k, pose_id, dtype=np.int64),
+                    "image_id": np.full(k, derive_id("image", oid, pose_index, view),
+                                        dtype=np.int64),
+                    "grasp_id": grasp_ids[keep],
+                    "hand_pose": hand_pose.astype(np.float32),
+                    "camera_intr": np.tile(intrinsics[view].astype(np.float32), (k, 1)),
+                    "camera_pose": np.tile(cam_poses[view].astype(np.float32), (k, 1, 1)),
+                })
+    if not chunks:
+        raise ObjectSkipped("no grasp has its jaw axis parallel to the table in any stable pose")
+    return {name: np.concatenate([c[name] for c in chunks]) for name in FIELDS}
