@@ -85,13 +85,11 @@ def _object_rows(path: Path, config: BuildConfig, summary: ObjectSummary) -> dic
     """The datapoints of one mesh; fills in the summary's ids, counts and stage times as it goes
     and raises MeshRejected or ObjectSkipped when the mesh yields none."""
     from .collision import CollisionChecker
-    from .crops import crop_grasps
     from .grasps import sample_antipodal
     from .ingest import prepare_mesh
     from .poses import stable_poses
     from .quality import grasp_epsilons, robust_labels
     from .raycast import MeshRaycaster
-    from .render import render_depth_batch, sample_cameras
 
     times = summary.stage_seconds
     with timed("ingest", times):
@@ -138,6 +136,31 @@ def _object_rows(path: Path, config: BuildConfig, summary: ObjectSummary) -> dic
             robust[labelled], samples[labelled] = labels.robust, labels.samples
             std_err[labelled] = labels.std_err
 
+    chunks = _rendered_rows(obj, caster, grasps, transforms, checks, quality=quality,
+                            robust=robust, samples=samples, std_err=std_err, config=config,
+                            times=times)
+    if not chunks:
+        raise ObjectSkipped("no grasp has its jaw axis parallel to the table in any stable pose")
+    return {name: np.concatenate([c[name] for c in chunks]) for name in FIELDS}
+
+
+def _rendered_rows(obj, caster, grasps, transforms: np.ndarray, checks: list, *,
+                   quality: np.ndarray, robust: np.ndarray, samples: np.ndarray,
+                   std_err: np.ndarray, config: BuildConfig,
+                   times: dict[str, float]) -> list[dict[str, np.ndarray]]:
+    """The object's datapoints, one dict of every schema field per rendered image: per stable
+    pose, its images, and in each the grasps whose jaw axis is parallel to the table there.
+
+    obj : the prepared mesh (ingest), caster : its ray caster, grasps : its G grasps in the object
+    frame; transforms : (P, 4, 4) stable poses; checks : per pose (aligned, collision_free),
+    (G,) bool each. quality, robust, std_err : (G,) float, samples : (G,) int32: each grasp's
+    labels (robust 0 where it collides in every pose). Render and crop seconds are added to
+    `times`. Empty when no grasp is aligned in any pose.
+    """
+    from .crops import crop_grasps
+    from .render import render_depth_batch, sample_cameras
+
+    oid, seed = obj.object_id, config.seed
     grasp_ids = np.array([derive_id("grasp", oid, g) for g in range(len(grasps))], dtype=np.int64)
     render, crops = config.render, config.crops
     threshold = config.quality.label_threshold
@@ -191,6 +214,4 @@ def _object_rows(path: Path, config: BuildConfig, summary: ObjectSummary) -> dic
                     "camera_intr": np.tile(intrinsics[view].astype(np.float32), (k, 1)),
                     "camera_pose": np.tile(cam_poses[view].astype(np.float32), (k, 1, 1)),
                 })
-    if not chunks:
-        raise ObjectSkipped("no grasp has its jaw axis parallel to the table in any stable pose")
-    return {name: np.concatenate([c[name] for c in chunks]) for name in FIELDS}
+    return chunks
