@@ -6,8 +6,8 @@ the objects to an executor (datagen/executors.py), which runs each through the p
 datagen/staging.py), and appends the staged objects to the shards in the order of the sorted
 mesh files, so the dataset depends only on the seed and config, not on the worker count or on
 which object finishes first. After every shard the manifest records the cursor (next object,
-rows of it already written); a killed build, run again, restarts from that cursor and
-reuses whatever staging files are whole, and the result equals an uninterrupted build.
+rows of it already written; `ShardCursor`); a killed build, run again, restarts from that cursor
+and reuses whatever staging files are whole, and the result equals an uninterrupted build.
 A resumed build first checks the size and sha256 of every shard the manifest lists and rebuilds
 the missing or damaged ones from the objects whose rows they hold (`_repair_shards`).
 
@@ -254,6 +254,71 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
         runner.close()
 
 
+class ShardCursor:
+    """The manifest's cursor kept in step with the shards as the objects' rows go in.
+
+    `add` appends one object's rows (after its summary) to the shard writer; each shard the
+    writer completes moves the cursor past that shard's rows and saves the manifest, and the
+    staging files of the objects then wholly in shards are removed. Its state is what a resumed
+    build would find: `summaries` of the objects taken so far (those before the cursor are the
+    manifest's), `unwritten` [object index, its rows, rows not yet in a shard] in mesh order,
+    and `consumed`, the index after the last object taken.
+    """
+
+    def __init__(self, out: Path, manifest: Manifest, config: BuildConfig,
+                 staged: dict[int, Path]):
+        self.out, self.manifest, self.staged = out, manifest, staged
+        self.first = manifest.cursor[0]
+        # Objects before the cursor's are in the shards already, their summaries in the manifest.
+        self.summaries: list[ObjectSummary] = manifest.objects[:self.first]
+        self.unwritten: list[list[int]] = []
+        self.consumed = self.first  # objects before this one are read from staging
+        self.writer = ShardWriter(out, config.shards.rows_per_shard, config.crops.out_size,
+                                  config.quality.label_threshold, config.shards.compression,
+                                  entries=manifest.shards, on_shard=self.shard_written)
+
+    def add(self, index: int, summary: ObjectSummary, rows: dict[str, np.ndarray] | None,
+            start_row: int = 0) -> None:
+        """Take the object at `index` (the next in mesh order): its summary, and its rows from
+        `start_row` on (the earlier ones are in shards already)."""
+        self.summaries.append(summary)
+        self.consumed = index + 1
+        if rows is not None and len(rows["label"]) > start_row:
+            n = len(rows["label"])
+            self.unwritten.append([index, n, n - start_row])
+            self.writer.append({name: arr[start_row:] for name, arr in rows.items()})
+
+    def shard_written(self, entry: ShardEntry) -> None:
+        """After every shard: move the cursor past its rows and save the manifest."""
+        manifest, unwritten = self.manifest, self.unwritten
+        written = entry.rows
+        while written:
+            step = min(written, unwritten[0][2])
+            unwritten[0][2] -= step
+            written -= step
+            if unwritten[0][2] == 0:
+                unwritten.pop(0)
+        manifest.cursor = ((unwritten[0][0], unwritten[0][1] - unwritten[0][2]) if unwritten
+                           else (self.consumed, 0))
+        manifest.objects = self.summaries[: manifest.cursor[0]]
+        manifest.shards = list(self.writer.entries)
+        manifest.update_totals()
+        manifest.write(self.out)
+        for done in range(self.first, manifest.cursor[0]):  # wholly in shards: staging not needed
+            self.staged[done].unlink(missing_ok=True)
+
+    def finish(self) -> None:
+        """Write the remaining rows as the last, shorter shard and save the complete manifest."""
+        self.writer.close()
+        manifest = self.manifest
+        manifest.objects = self.summaries
+        manifest.cursor = (self.consumed, 0)
+        manifest.shards = list(self.writer.entries)
+        manifest.update_totals()
+        manifest.complete = True
+        manifest.write(self.out)
+
+
 def _build_objects(out: Path, manifest: Manifest, meshes: list[Path], config: BuildConfig,
                    runner, progress: bool, run: BuildRun) -> dict:
     """Repair damaged shards, then run the objects after the manifest's cursor through `runner`
@@ -263,64 +328,27 @@ def _build_objects(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
     _repair_shards(out, manifest, meshes, config, runner, progress, run)
 
     first, skip_rows = manifest.cursor
-    # Objects before the cursor's are in the shards already; their summaries are in the manifest.
-    summaries: list[ObjectSummary] = manifest.objects[:first]
     ids = [object_id_for(p, config.ingest) for p in meshes]
     staged = {i: staging_file(out, i, ids[i]) for i in range(first, len(meshes))}
-
-    unwritten: list[list[int]] = []  # [object index, its rows, rows not yet in a shard], in order
-    consumed = first  # objects before this one are read from staging
+    cursor = ShardCursor(out, manifest, config, staged)
     produced = 0
     started = time.perf_counter()
     bar = tqdm(total=len(meshes), initial=first, unit="obj", disable=not progress,
                desc="objects", dynamic_ncols=True)
-
-    def record(entry: ShardEntry) -> None:
-        """After every shard: move the cursor past its rows and save the manifest."""
-        written = entry.rows
-        while written:
-            step = min(written, unwritten[0][2])
-            unwritten[0][2] -= step
-            written -= step
-            if unwritten[0][2] == 0:
-                unwritten.pop(0)
-        manifest.cursor = ((unwritten[0][0], unwritten[0][1] - unwritten[0][2]) if unwritten
-                           else (consumed, 0))
-        manifest.objects = summaries[: manifest.cursor[0]]
-        manifest.shards = list(writer.entries)
-        manifest.update_totals()
-        manifest.write(out)
-        for done in range(first, manifest.cursor[0]):  # wholly in shards: staging not needed
-            staged[done].unlink(missing_ok=True)
-
-    writer = ShardWriter(out, config.shards.rows_per_shard, config.crops.out_size,
-                         config.quality.label_threshold, config.shards.compression,
-                         entries=manifest.shards, on_shard=record)
     jobs = [ObjectJob(meshes[i], staged[i]) for i in range(first, len(meshes))]
     try:
         for i, (summary, rows) in enumerate(results_in_order(runner, jobs), start=first):
-            summaries.append(summary)
-            consumed = i + 1
+            start_row = skip_rows if i == first else 0
+            cursor.add(i, summary, rows, start_row)
             if rows is not None:
-                start_row = skip_rows if i == first else 0
-                n = len(rows["label"])
-                if n > start_row:
-                    unwritten.append([i, n, n - start_row])
-                    writer.append({name: arr[start_row:] for name, arr in rows.items()})
-                produced += n - start_row
+                produced += len(rows["label"]) - start_row
             bar.update(1)
             elapsed = max(time.perf_counter() - started, 1e-9)
             bar.set_postfix(datapoints=produced, dps=f"{produced / elapsed:.0f}/s")
-        writer.close()  # the remaining rows form the last, shorter shard
+        cursor.finish()
     finally:
         bar.close()
 
-    manifest.objects = summaries
-    manifest.cursor = (len(meshes), 0)
-    manifest.shards = list(writer.entries)
-    manifest.update_totals()
-    manifest.complete = True
-    manifest.write(out)
     shutil.rmtree(out / STAGING, ignore_errors=True)
     run.objects_built, run.datapoints_written = len(meshes) - first, produced
     return manifest.to_dict()
