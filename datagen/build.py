@@ -114,12 +114,50 @@ def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
     The shards are the objects' rows in mesh order cut every rows_per_shard rows, so shard k holds
     a known row range, and the objects whose rows overlap it are known from their datapoints
     (and, in an unfinished build, the cursor's rows of the next object). Those objects run
-    through the pipeline again on the build's executor `runner` (deterministic: the same rows), the shard is written under a new
-    name and replaces the damaged one only if its sha256 is the manifest's.
+    through the pipeline again on the build's executor `runner` (deterministic: the same rows),
+    the shard is written under a new name and replaces the damaged one only if its sha256 is the
+    manifest's.
     """
     from tqdm import tqdm
 
     start = time.perf_counter()
+    damaged = _damaged_shards(out, manifest, progress)
+    run.check_seconds = time.perf_counter() - start
+    if not damaged:
+        return
+
+    counts, object_start, shard_start = _row_ranges(out, manifest)
+    holders = {k: [i for i, n in enumerate(counts) if n and object_start[i] < shard_start[k + 1]
+                   and object_start[i + 1] > shard_start[k]] for k in damaged}
+    indices = sorted(set().union(*holders.values()))
+    _check_unchanged(out, manifest, meshes, config, indices)
+    staged = {i: staging_file(out, i, object_id_for(meshes[i], config.ingest)) for i in indices}
+    say = (lambda text: tqdm.write(text, file=sys.stderr)) if progress else (lambda text: None)
+    for k, reason in damaged.items():
+        names = ", ".join(meshes[i].name for i in holders[k])
+        say(f"{manifest.shards[k].file}: {reason}; rebuilding it from {names}")
+
+    rows_of = _rerun_objects(out, meshes, staged, indices, counts, runner, progress)
+    for k in sorted(damaged):
+        pieces = []
+        for i in holders[k]:
+            lo = max(shard_start[k], object_start[i]) - object_start[i]
+            hi = min(shard_start[k + 1], object_start[i + 1]) - object_start[i]
+            pieces.append({name: arr[lo:hi] for name, arr in rows_of[i].items()})
+        block = {name: np.concatenate([p[name] for p in pieces]) for name in FIELDS}
+        _rewrite_shard(out, manifest.shards[k], block, config)
+        run.shards_repaired.append(manifest.shards[k].file)
+        say(f"{manifest.shards[k].file}: rebuilt, sha256 matches the manifest")
+    for i in indices:
+        if i < manifest.cursor[0]:  # wholly in shards: the build does not read it again
+            staged[i].unlink(missing_ok=True)
+
+
+def _damaged_shards(out: Path, manifest: Manifest, progress: bool) -> dict[int, str]:
+    """{index in manifest.shards: what is wrong} of the shards whose size or sha256 is not the
+    manifest's; records the size of sound shards in a manifest from before sizes were kept."""
+    from tqdm import tqdm
+
     damaged = {}
     for k, entry in enumerate(tqdm(manifest.shards, desc="check shards", unit="shard",
                                    disable=not progress or not manifest.shards,
@@ -129,10 +167,12 @@ def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
             damaged[k] = reason
         elif entry.bytes is None:  # a manifest from before sizes were recorded
             entry.bytes = (out / entry.file).stat().st_size
-    run.check_seconds = time.perf_counter() - start
-    if not damaged:
-        return
+    return damaged
 
+
+def _row_ranges(out: Path, manifest: Manifest) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """(rows of each object in shards, first row of each object, first row of each shard), the
+    last two with the total row count appended; BuildError if the totals disagree."""
     counts = [o.datapoints for o in manifest.objects]
     if manifest.cursor[1]:
         counts.append(manifest.cursor[1])  # the first rows of the next object are in shards too
@@ -143,26 +183,33 @@ def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
         raise BuildError(f"--out {out}: its manifest lists {shard_start[-1]} rows in shards but "
                          f"{object_start[-1]} in objects, so damaged shards cannot be rebuilt; "
                          "build into a new --out folder.")
-    holders = {k: [i for i, n in enumerate(counts) if n and object_start[i] < shard_start[k + 1]
-                   and object_start[i + 1] > shard_start[k]] for k in damaged}
-    indices = sorted(set().union(*holders.values()))
+    return counts, object_start, shard_start
+
+
+def _check_unchanged(out: Path, manifest: Manifest, meshes: list[Path], config: BuildConfig,
+                     indices: list[int]) -> None:
+    """BuildError unless each mesh at `indices` that the manifest has a summary of still has
+    the object_id it records (the same file content)."""
     for i in indices:
         recorded = manifest.objects[i].object_id if i < len(manifest.objects) else None
         if recorded is not None and object_id_for(meshes[i], config.ingest) != recorded:
             raise BuildError(f"--meshes: {meshes[i].name} is not the file the dataset in {out} "
                              "was built from (its content changed), so its shards cannot be "
                              "rebuilt; restore the file or build into a new --out folder.")
-    staged = {i: staging_file(out, i, object_id_for(meshes[i], config.ingest)) for i in indices}
-    say = (lambda text: tqdm.write(text, file=sys.stderr)) if progress else (lambda text: None)
-    for k, reason in damaged.items():
-        names = ", ".join(meshes[i].name for i in holders[k])
-        say(f"{manifest.shards[k].file}: {reason}; rebuilding it from {names}")
+
+
+def _rerun_objects(out: Path, meshes: list[Path], staged: dict[int, Path], indices: list[int],
+                   counts: list[int], runner,
+                   progress: bool) -> dict[int, dict[str, np.ndarray]]:
+    """{index: rows} of the objects at `indices`, on the build's executor (staged objects are
+    read, the others computed); BuildError if one now yields fewer rows than the shards hold."""
+    from tqdm import tqdm
 
     jobs = [ObjectJob(meshes[i], staged[i]) for i in indices]
     bar = tqdm(total=len(jobs), desc="repair", unit="obj", disable=not progress,
                dynamic_ncols=True)
     rows_of = {}
-    try:  # the build's own executor: staged objects are read, the others computed
+    try:
         for i, (_, rows) in zip(indices, results_in_order(runner, jobs)):
             rows_of[i] = rows
             bar.update(1)
@@ -173,30 +220,24 @@ def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
             raise BuildError(f"--meshes: {meshes[i].name} now yields fewer datapoints than the "
                              f"dataset in {out} holds of it (did it change?), so its shards "
                              "cannot be rebuilt; restore the file or build into a new --out.")
-    for k in sorted(damaged):
-        entry = manifest.shards[k]
-        pieces = []
-        for i in holders[k]:
-            lo = max(shard_start[k], object_start[i]) - object_start[i]
-            hi = min(shard_start[k + 1], object_start[i + 1]) - object_start[i]
-            pieces.append({name: arr[lo:hi] for name, arr in rows_of[i].items()})
-        block = {name: np.concatenate([p[name] for p in pieces]) for name in FIELDS}
-        target = out / entry.file
-        rebuilt = target.with_name(target.name + ".rebuilt")
-        sha = write_shard(rebuilt, block, config.crops.out_size, config.quality.label_threshold,
-                          config.shards.compression)
-        if sha != entry.sha256:
-            rebuilt.unlink()
-            raise BuildError(f"--out {out}: {entry.file} rebuilt with other bytes than the "
-                             "manifest records (this machine's package versions differ from "
-                             "the manifest's `versions`?); the damaged file is left as it was: "
-                             "build into a new --out folder.")
-        os.replace(rebuilt, target)
-        run.shards_repaired.append(entry.file)
-        say(f"{entry.file}: rebuilt, sha256 matches the manifest")
-    for i in indices:
-        if i < manifest.cursor[0]:  # wholly in shards: the build does not read it again
-            staged[i].unlink(missing_ok=True)
+    return rows_of
+
+
+def _rewrite_shard(out: Path, entry: ShardEntry, block: dict[str, np.ndarray],
+                   config: BuildConfig) -> None:
+    """Write `block` as the shard `entry` under a new name, and over the damaged file only if
+    its sha256 is the one the manifest records (else BuildError, the damaged file kept)."""
+    target = out / entry.file
+    rebuilt = target.with_name(target.name + ".rebuilt")
+    sha = write_shard(rebuilt, block, config.crops.out_size, config.quality.label_threshold,
+                      config.shards.compression)
+    if sha != entry.sha256:
+        rebuilt.unlink()
+        raise BuildError(f"--out {out}: {entry.file} rebuilt with other bytes than the "
+                         "manifest records (this machine's package versions differ from "
+                         "the manifest's `versions`?); the damaged file is left as it was: "
+                         "build into a new --out folder.")
+    os.replace(rebuilt, target)
 
 
 def check_part(part: tuple[int, int] | None, num_meshes: int | None = None) -> None:
