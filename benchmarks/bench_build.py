@@ -46,7 +46,7 @@ def main() -> None:
     parser.add_argument("--images-per-pose", type=int, default=50)
     parser.add_argument("--keep", help="keep the dataset in this folder instead of a temp dir")
     parser.add_argument("--config", help="YAML build config (as datagen build --config)")
-    parser.add_argument("--executor", choices=["local", "ray"], default="local")
+    parser.add_argument("--executor", choices=list(executors.EXECUTORS), default="local")
     parser.add_argument("--address", help="with --executor ray: an existing Ray cluster")
     parser.add_argument("--ray-nodes", type=int, default=2,
                         help="with --executor ray and no --address: one-CPU nodes to start here")

@@ -28,7 +28,7 @@ import numpy as np
 
 from . import __version__
 from .config import BuildConfig, validate
-from .executors import ObjectJob, check_executor, open_executor, results_in_order
+from .executors import Executor, ObjectJob, check_executor, open_executor, results_in_order
 from .ingest import list_meshes, object_id_for
 from .manifest import Manifest, ObjectSummary, ShardEntry, mesh_name
 from .pipeline import BuildError, library_versions
@@ -108,7 +108,7 @@ def _open_output(out: Path, config: BuildConfig, meshes: list[Path],
 
 
 def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: BuildConfig,
-                   runner, progress: bool, run: BuildRun) -> None:
+                   runner: Executor, progress: bool, run: BuildRun) -> None:
     """Rewrite every shard the manifest lists that is missing or not the file it records.
 
     The shards are the objects' rows in mesh order cut every rows_per_shard rows, so shard k holds
@@ -199,7 +199,7 @@ def _check_unchanged(out: Path, manifest: Manifest, meshes: list[Path], config: 
 
 
 def _rerun_objects(out: Path, meshes: list[Path], staged: dict[int, Path], indices: list[int],
-                   counts: list[int], runner,
+                   counts: list[int], runner: Executor,
                    progress: bool) -> dict[int, dict[str, np.ndarray]]:
     """{index: rows} of the objects at `indices`, on the build's executor (staged objects are
     read, the others computed); BuildError if one now yields fewer rows than the shards hold."""
@@ -361,7 +361,7 @@ class ShardCursor:
 
 
 def _build_objects(out: Path, manifest: Manifest, meshes: list[Path], config: BuildConfig,
-                   runner, progress: bool, run: BuildRun) -> dict:
+                   runner: Executor, progress: bool, run: BuildRun) -> dict:
     """Repair damaged shards, then run the objects after the manifest's cursor through `runner`
     and append their rows to the shards in mesh order; returns the finished manifest."""
     from tqdm import tqdm

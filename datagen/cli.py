@@ -10,6 +10,8 @@ from pathlib import Path
 
 
 def _parser() -> argparse.ArgumentParser:
+    from .executors import EXECUTORS
+
     parser = argparse.ArgumentParser(
         prog="datagen", description="Generate Dex-Net 2.0 style grasp datasets from meshes."
     )
@@ -30,7 +32,7 @@ def _parser() -> argparse.ArgumentParser:
     build.add_argument("--part", default=None, metavar="I/N",
                        help="build only the meshes whose index is I modulo N (one part of a "
                             "split build; join the parts with `datagen merge`)")
-    build.add_argument("--executor", choices=["local", "ray"], default="local",
+    build.add_argument("--executor", choices=list(EXECUTORS), default="local",
                        help="where objects are processed: local worker processes (default) or "
                             "Ray tasks (pip install 'graspforge[ray]')")
     build.add_argument("--address", default=None, metavar="HOST:PORT",

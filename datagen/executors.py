@@ -27,10 +27,11 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Any, Iterable, Iterator, Protocol
 
 import numpy as np
 
+from . import __version__
 from .config import BuildConfig
 from .manifest import ObjectSummary
 from .pipeline import BuildError, library_versions, object_datapoints
@@ -54,7 +55,37 @@ class ObjectJob:
     staging: Path
 
 
-def results_in_order(executor, jobs: Iterable[ObjectJob]) -> Iterator[tuple[ObjectSummary, Rows | None]]:
+class Executor(Protocol):
+    """What the build needs of an executor (LocalProcesses, RayTasks; listed in EXECUTORS).
+
+    `results_in_order` submits jobs and reads their results in job order, at most `window`
+    submitted and not yet read; `datagen build` opens an executor from its flags and closes it
+    when the build ends, also after an error.
+    """
+
+    window: int  # jobs in flight at most
+
+    @classmethod
+    def check_flags(cls, address: str | None, workers: int | None) -> None:
+        """Raise BuildError unless --address and --workers fit this executor (before `open`)."""
+
+    @classmethod
+    def open(cls, config: BuildConfig, out: Path, workers: int,
+             address: str | None) -> Executor:
+        """The executor of a build into `out` with `workers` (and the Ray `address`)."""
+
+    def submit(self, job: ObjectJob) -> Any:
+        """Start the job; returns the handle `result` takes."""
+
+    def result(self, job: ObjectJob, handle: Any) -> tuple[ObjectSummary, Rows | None] | None:
+        """Wait for the job: its (summary, rows), or None when they are in its staging file."""
+
+    def close(self) -> None:
+        """Stop the workers this executor started."""
+
+
+def results_in_order(executor: Executor,
+                     jobs: Iterable[ObjectJob]) -> Iterator[tuple[ObjectSummary, Rows | None]]:
     """(summary, rows or None) of each job, in the order of `jobs`.
 
     A job whose staging file exists already (from an interrupted build) is read, not computed.
@@ -91,6 +122,16 @@ class LocalProcesses:
         self.window = WINDOW_PER_WORKER * workers
         self.pool = ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
 
+    @classmethod
+    def check_flags(cls, address: str | None, workers: int | None) -> None:
+        if address is not None:
+            raise BuildError("--address is the Ray cluster to run on; give it with "
+                             "--executor ray.")
+
+    @classmethod
+    def open(cls, config, out: Path, workers: int, address: str | None) -> LocalProcesses:
+        return cls(config, workers)
+
     def submit(self, job: ObjectJob):
         if self.pool is None:
             return job  # computed in result(), in this process
@@ -121,8 +162,6 @@ def _import_ray():
 def _software() -> dict:
     """graspforge's version and those of the libraries the rows depend on (as in the manifest;
     not Python's, whose minor version Ray itself requires to be the same on every node)."""
-    from . import __version__
-
     libraries = {k: v for k, v in library_versions().items() if k != "python"}
     return {"graspforge": __version__, **libraries}
 
@@ -173,6 +212,19 @@ class RayTasks:
         self.token = out / STAGING / f"shared-{uuid.uuid4().hex}"
         self.token.write_text("a node that sees this file writes its staging files here\n")
 
+    @classmethod
+    def check_flags(cls, address: str | None, workers: int | None) -> None:
+        _import_ray()
+        if address is not None and workers is not None:
+            raise BuildError("--workers is for a build on this machine; a Ray cluster (--address) "
+                             "runs one object per CPU of its nodes (ray start --num-cpus N).")
+        if address is not None:
+            _check_reachable(address)
+
+    @classmethod
+    def open(cls, config, out: Path, workers: int, address: str | None) -> RayTasks:
+        return cls(config, out, address, workers)
+
     def submit(self, job: ObjectJob):
         return self.task.remote(job.mesh.name, job.mesh.read_bytes(), str(job.mesh),
                                 self.config, str(job.staging), str(self.token), _software())
@@ -204,21 +256,6 @@ class RayTasks:
             self.ray.shutdown()
 
 
-def check_executor(kind: str, address: str | None, workers: int | None) -> None:
-    """Raise BuildError unless the executor flags fit together (and Ray is there for "ray")."""
-    if kind not in ("local", "ray"):
-        raise BuildError(f"--executor {kind}: give local or ray.")
-    if kind == "local" and address is not None:
-        raise BuildError("--address is the Ray cluster to run on; give it with --executor ray.")
-    if kind == "ray":
-        _import_ray()
-        if address is not None and workers is not None:
-            raise BuildError("--workers is for a build on this machine; a Ray cluster (--address) "
-                             "runs one object per CPU of its nodes (ray start --num-cpus N).")
-        if address is not None:
-            _check_reachable(address)
-
-
 def _check_reachable(address: str) -> None:
     """Raise BuildError unless something listens at HOST:PORT (ray.init would wait for minutes)."""
     host, _, port = address.rpartition(":")
@@ -232,9 +269,21 @@ def _check_reachable(address: str) -> None:
                          "start one with ray start --head, or fix the address.") from None
 
 
-def open_executor(kind: str, config, out: Path, workers: int, address: str | None = None):
+# `datagen build --executor KIND`: the one list of executors, read by the CLI's choices,
+# check_executor and open_executor. A new executor is a class with the Executor methods and a
+# line here.
+EXECUTORS: dict[str, type[Executor]] = {"local": LocalProcesses, "ray": RayTasks}
+
+
+def check_executor(kind: str, address: str | None, workers: int | None) -> None:
+    """Raise BuildError unless the executor flags fit together (and Ray is there for "ray")."""
+    if kind not in EXECUTORS:
+        raise BuildError(f"--executor {kind}: give {' or '.join(EXECUTORS)}.")
+    EXECUTORS[kind].check_flags(address, workers)
+
+
+def open_executor(kind: str, config, out: Path, workers: int,
+                  address: str | None = None) -> Executor:
     """The executor for `datagen build --executor KIND` (checked by check_executor); the caller
     closes it."""
-    if kind == "ray":
-        return RayTasks(config, out, address, workers)
-    return LocalProcesses(config, workers)
+    return EXECUTORS[kind].open(config, out, workers, address)

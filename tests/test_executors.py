@@ -81,3 +81,27 @@ def test_a_node_with_other_library_versions_is_refused(meshes, tmp_path):
         _ray_object("jenga.obj", (meshes / "jenga.obj").read_bytes(), str(meshes / "jenga.obj"),
                     from_dict({}), str(tmp_path / "staged.h5"), str(tmp_path / "token"), driver)
     assert not (tmp_path / "staged.h5").exists()
+
+
+def test_an_executor_added_to_the_list_is_offered_checked_and_opened(monkeypatch, tmp_path):
+    """EXECUTORS is the one list: the CLI's --executor choices, check_executor and
+    open_executor all read it."""
+    from datagen.cli import _parser
+    from datagen.executors import EXECUTORS, LocalProcesses, open_executor
+
+    class Inline(LocalProcesses):
+        """Local processes under another name."""
+
+    build = ["build", "--meshes", "m", "--out", "o", "--executor"]
+    with pytest.raises(SystemExit):
+        _parser().parse_args(build + ["inline"])
+    monkeypatch.setitem(EXECUTORS, "inline", Inline)
+    assert _parser().parse_args(build + ["inline"]).executor == "inline"
+    check_executor("inline", None, 1)
+    with pytest.raises(BuildError, match="--address"):
+        check_executor("inline", "127.0.0.1:6379", None)
+    runner = open_executor("inline", from_dict({}), tmp_path, 1)
+    try:
+        assert type(runner) is Inline and runner.window == 2
+    finally:
+        runner.close()
