@@ -29,7 +29,7 @@ import numpy as np
 from . import __version__
 from .config import BuildConfig, validate
 from .executors import Executor, ObjectJob, check_executor, open_executor, results_in_order
-from .ingest import list_meshes, object_id_for
+from .ingest import MESH_SUFFIXES, list_meshes, object_id_for
 from .manifest import Manifest, ObjectSummary, ShardEntry, mesh_name
 from .pipeline import BuildError, library_versions
 from .schema import FIELDS, MANIFEST_NAME, SCHEMA_VERSION, SHARD_DIR
@@ -277,7 +277,8 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
     if config.max_objects:
         meshes = meshes[: config.max_objects]
     if not meshes:
-        raise BuildError(f"--meshes {meshes_dir}: no mesh files (.obj .stl .ply .off .glb) in it.")
+        raise BuildError(f"--meshes {meshes_dir}: no mesh files "
+                         f"({' '.join(MESH_SUFFIXES)}) in it.")
     check_part(part, len(meshes))
     manifest = _open_output(out, config, meshes, part)
     if part is not None:

@@ -1,4 +1,7 @@
-"""The `datagen` command: build, merge, stats, verify, show, export, meshes (docs/cli.md)."""
+"""The `datagen` command (docs/cli.md).
+
+Subcommands: build, merge, stats, verify, show, export, gripper, meshes, show-meshes.
+"""
 
 from __future__ import annotations
 
