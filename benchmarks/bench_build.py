@@ -22,6 +22,7 @@ import argparse
 import os
 import resource
 import shutil
+import sys
 import tempfile
 import threading
 import time
@@ -45,7 +46,7 @@ def main() -> None:
     parser.add_argument("--images-per-pose", type=int, default=50)
     parser.add_argument("--keep", help="keep the dataset in this folder instead of a temp dir")
     parser.add_argument("--config", help="YAML build config (as datagen build --config)")
-    parser.add_argument("--executor", choices=["local", "ray"], default="local")
+    parser.add_argument("--executor", choices=list(executors.EXECUTORS), default="local")
     parser.add_argument("--address", help="with --executor ray: an existing Ray cluster")
     parser.add_argument("--ray-nodes", type=int, default=2,
                         help="with --executor ray and no --address: one-CPU nodes to start here")
@@ -70,7 +71,8 @@ def _ray_cluster(args):
     if args.address:
         yield args.address, None
         return
-    from datagen.executors import local_ray_nodes
+    sys.path.insert(0, str(REPO / "tests"))  # the local Ray cluster of tests/test_ray.py
+    from ray_cluster import local_ray_nodes
 
     with local_ray_nodes(count=args.ray_nodes, cpus_per_node=1) as (address, nodes):
         yield address, {node.pid for node in nodes}

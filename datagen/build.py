@@ -1,11 +1,13 @@
 """`datagen build`: every object through the pipeline, in parallel, into resumable shards.
 
-Objects are processed by worker processes, each writing its datapoints to a staging file
-(`OUT/.staging/`, renamed when whole). The main process appends staged objects to the shards in
-the order of the sorted mesh files, so the dataset depends only on the seed and config, not on
-the worker count or on which object finishes first. After every shard the manifest records the
-cursor (next object, rows of it already written); a killed build, run again, restarts from that
-cursor and reuses whatever staging files are whole, and the result equals an uninterrupted build.
+This module orchestrates: it opens (or resumes) the output folder, repairs damaged shards, hands
+the objects to an executor (datagen/executors.py), which runs each through the pipeline
+(datagen/pipeline.py) and leaves its datapoints in a staging file (`OUT/.staging/`,
+datagen/staging.py), and appends the staged objects to the shards in the order of the sorted
+mesh files, so the dataset depends only on the seed and config, not on the worker count or on
+which object finishes first. After every shard the manifest records the cursor (next object,
+rows of it already written; `ShardCursor`); a killed build, run again, restarts from that cursor
+and reuses whatever staging files are whole, and the result equals an uninterrupted build.
 A resumed build first checks the size and sha256 of every shard the manifest lists and rebuilds
 the missing or damaged ones from the objects whose rows they hold (`_repair_shards`).
 
@@ -15,41 +17,25 @@ whose index in the mesh list is I modulo N); `datagen merge` (datagen/merge.py) 
 
 from __future__ import annotations
 
-import json
 import os
-import platform
 import shutil
 import sys
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
-import h5py
 import numpy as np
 
 from . import __version__
-from .atomic import atomic_write
 from .config import BuildConfig, validate
-from .executors import ObjectJob, check_executor, open_executor, results_in_order
-from .ingest import MeshRejected, list_meshes, object_id_for, prepare_mesh
+from .executors import Executor, ObjectJob, check_executor, open_executor, results_in_order
+from .ingest import MESH_SUFFIXES, list_meshes, object_id_for
 from .manifest import Manifest, ObjectSummary, ShardEntry, mesh_name
+from .pipeline import BuildError, library_versions
 from .schema import FIELDS, MANIFEST_NAME, SCHEMA_VERSION, SHARD_DIR
-from .seeding import derive_id, stage_rng
 from .shards import ShardWriter, write_shard
+from .staging import STAGING, staging_file
 from .verify import shard_damage
-
-STAGING = ".staging"
-RENDER_BATCH = 10  # images rendered per batched ray cast (memory: 10 x H x W float32)
-
-
-class BuildError(RuntimeError):
-    """The build cannot proceed for a reason the user can fix; str says how."""
-
-
-class ObjectSkipped(Exception):
-    """The mesh was read but yields no datapoints; str says why (the summary's reason)."""
 
 
 @dataclass
@@ -62,195 +48,11 @@ class BuildRun:
     check_seconds: float = 0.0  # size and sha256 of the shards already written
 
 
-@contextmanager
-def timed(stage: str, seconds: dict[str, float]) -> Iterator[None]:
-    """Add the wall time of the block to seconds[stage], also when the block raises."""
-    start = time.perf_counter()
-    try:
-        yield
-    finally:
-        seconds[stage] += time.perf_counter() - start
-
-
-def object_datapoints(path: str | Path,
-                      config: BuildConfig) -> tuple[ObjectSummary, dict[str, np.ndarray] | None]:
-    """Run one mesh through the pipeline.
-
-    Returns (summary, rows: every schema field or None). A mesh that is rejected or yields no
-    datapoints gives a summary with status "skipped" and its reason; either way the summary
-    holds the seconds spent, per stage in `stage_seconds`.
-    """
-    path = Path(path)
-    summary = ObjectSummary(name=path.stem, file=str(path))
-    start = time.perf_counter()
-    try:
-        rows = _object_rows(path, config, summary)
-    except (MeshRejected, ObjectSkipped) as exc:
-        rows, summary.reason = None, str(exc)
-    summary.seconds = time.perf_counter() - start
-    if rows is not None:
-        summary.status = "ok"
-        summary.datapoints = int(len(rows["label"]))
-        summary.positives = int(rows["label"].sum())
-        summary.positive_rate = summary.positives / summary.datapoints
-    return summary, rows
-
-
-def _object_rows(path: Path, config: BuildConfig, summary: ObjectSummary) -> dict[str, np.ndarray]:
-    """The datapoints of one mesh; fills in the summary's ids, counts and stage times as it goes
-    and raises MeshRejected or ObjectSkipped when the mesh yields none."""
-    from .collision import CollisionChecker
-    from .crops import crop_grasps
-    from .grasps import sample_antipodal
-    from .poses import stable_poses
-    from .quality import grasp_epsilons, robust_labels
-    from .raycast import MeshRaycaster
-    from .render import render_depth_batch, sample_cameras
-
-    times = summary.stage_seconds
-    with timed("ingest", times):
-        obj = prepare_mesh(path, config.ingest)
-    summary.object_id = obj.object_id
-    oid, seed = obj.object_id, config.seed
-
-    with timed("poses", times):
-        transforms, _ = stable_poses(obj.mesh, config.poses.min_prob,
-                                     config.poses.merge_angle_deg)
-    if len(transforms) == 0:
-        raise ObjectSkipped(
-            f"no stable pose has probability >= poses.min_prob ({config.poses.min_prob}): a "
-            "round object spreads its rest probability over many small facets; raise "
-            "poses.merge_angle_deg or lower poses.min_prob in the config to keep it"
-        )
-
-    with timed("grasps", times):
-        caster = MeshRaycaster.from_trimesh(obj.mesh)
-        grasps = sample_antipodal(obj.mesh, config.gripper, stage_rng(seed, oid, "grasps"),
-                                  config.grasps, caster)
-    summary.poses, summary.grasps = len(transforms), len(grasps)
-    if len(grasps) == 0:
-        raise ObjectSkipped("no antipodal grasp fits the gripper (the object may be too large)")
-
-    with timed("collision", times):
-        checker = CollisionChecker(obj.mesh, config.gripper, config.grasps)
-        checks = [checker.check_pose(grasps, T_pose) for T_pose in transforms]
-
-    # Robust labels only for grasps that are collision-free in some pose: a colliding row's
-    # robust quality is 0 whatever its perturbations give.
-    with timed("quality", times):
-        physics = (obj.center_of_mass, config.quality, config.gripper.max_width,
-                   config.gripper.finger_radius)
-        quality = grasp_epsilons(caster, grasps.centers, grasps.axes,
-                                 config.quality.friction_coef, *physics)
-        labelled = np.flatnonzero(np.any([free for _, free in checks], axis=0))
-        robust = np.zeros(len(grasps))
-        samples = np.zeros(len(grasps), dtype=np.int32)
-        std_err = np.zeros(len(grasps))
-        if len(labelled):
-            streams = [stage_rng(seed, oid, f"quality/{key}") for key in grasps.keys[labelled]]
-            labels = robust_labels(caster, grasps.centers[labelled], grasps.axes[labelled],
-                                   *physics, streams)
-            robust[labelled], samples[labelled] = labels.robust, labels.samples
-            std_err[labelled] = labels.std_err
-
-    grasp_ids = np.array([derive_id("grasp", oid, int(key)) for key in grasps.keys], dtype=np.int64)
-    render, crops = config.render, config.crops
-    threshold = config.quality.label_threshold
-    chunks = []
-    for pose_index, (T_pose, (aligned, collision_free)) in enumerate(zip(transforms, checks)):
-        keep = np.flatnonzero(aligned)
-        if len(keep) == 0:
-            continue
-        free = collision_free[keep]
-        # Labels from the stored float32 values, so that label == (robust_quality > threshold).
-        pose_robust = np.where(free, robust[keep], 0.0).astype(np.float32)
-        pose_std_err = np.where(free, std_err[keep], 0.0).astype(np.float32)
-        pose_id = derive_id("pose", oid, pose_index)
-        cam_poses, intrinsics, offsets = (np.concatenate(parts) for parts in zip(*(
-            sample_cameras(stage_rng(seed, oid, f"render/{pose_index}/{view}"), 1, render)
-            for view in range(render.images_per_pose))))
-        # The table is the same everywhere, so moving the object by an offset on it is moving
-        # the camera by minus the offset: every image of a pose then shares one object transform.
-        cam_poses = cam_poses.copy()
-        cam_poses[:, :2, 3] -= offsets
-        centers = grasps.centers[keep] @ T_pose[:3, :3].T + T_pose[:3, 3]
-        axes = grasps.axes[keep] @ T_pose[:3, :3].T
-        k = len(keep)
-        for batch in range(0, render.images_per_pose, RENDER_BATCH):
-            views = range(batch, min(batch + RENDER_BATCH, render.images_per_pose))
-            with timed("render", times):
-                depths = render_depth_batch(caster, T_pose, cam_poses[views.start:views.stop],
-                                            intrinsics[views.start:views.stop], render.height,
-                                            render.width, bounds=obj.mesh.bounds)
-            for view, depth in zip(views, depths):
-                with timed("crops", times):
-                    images, grasp_depth, hand_pose = crop_grasps(
-                        depth, intrinsics[view], cam_poses[view], centers, axes,
-                        config.gripper.max_width, crops.crop_size, crops.out_size,
-                    )
-                chunks.append({
-                    "depth_ims": images.astype(np.float32),
-                    "grasp_depth": grasp_depth.astype(np.float32),
-                    "robust_quality": pose_robust,
-                    "robust_samples": samples[keep],
-                    "robust_std_err": pose_std_err,
-                    "quality": quality[keep].astype(np.float32),
-                    "label": (pose_robust > threshold).astype(np.uint8),
-                    "collision_free": free.astype(bool),
-                    "object_id": np.full(k, oid, dtype=np.int64),
-                    "pose_id": np.full(k, pose_id, dtype=np.int64),
-                    "image_id": np.full(k, derive_id("image", oid, pose_index, view),
-                                        dtype=np.int64),
-                    "grasp_id": grasp_ids[keep],
-                    "hand_pose": hand_pose.astype(np.float32),
-                    "camera_intr": np.tile(intrinsics[view].astype(np.float32), (k, 1)),
-                    "camera_pose": np.tile(cam_poses[view].astype(np.float32), (k, 1, 1)),
-                })
-    if not chunks:
-        raise ObjectSkipped("no grasp has its jaw axis parallel to the table in any stable pose")
-    return {name: np.concatenate([c[name] for c in chunks]) for name in FIELDS}
-
-
-def _staging_file(out: Path, index: int, object_id: int) -> Path:
-    return out / STAGING / f"object-{index:06d}-{object_id}.h5"
-
-
-def _stage_object(path: str, config: BuildConfig, staging: str) -> None:
-    """Worker: process one object and write its summary and rows to the staging file."""
-    _write_staged(staging, *object_datapoints(path, config))
-
-
-def _write_staged(staging: str | Path, summary: ObjectSummary,
-                  rows: dict[str, np.ndarray] | None) -> None:
-    with atomic_write(staging) as tmp, h5py.File(tmp, "w") as f:
-        f.attrs["summary"] = json.dumps(summary.to_dict())
-        if rows is not None:
-            for name in FIELDS:
-                f.create_dataset(name, data=rows[name])
-
-
-def _read_staged(path: Path) -> tuple[ObjectSummary, dict[str, np.ndarray] | None]:
-    with h5py.File(path, "r") as f:
-        summary = ObjectSummary.from_dict(json.loads(f.attrs["summary"]))
-        rows = {name: f[name][()] for name in FIELDS} if "label" in f else None
-    summary.file = mesh_name(summary.file)  # relative to --meshes, as the manifest records it
-    return summary, rows
-
-
-def _versions() -> dict:
-    import open3d
-    import scipy
-    import trimesh
-
-    return {"python": platform.python_version(), "numpy": np.__version__,
-            "scipy": scipy.__version__, "trimesh": trimesh.__version__,
-            "open3d": open3d.__version__, "h5py": h5py.__version__}
-
-
 def _new_manifest(config: BuildConfig, meshes: list[Path],
                   part: tuple[int, int] | None = None) -> Manifest:
     return Manifest(
-        schema_version=SCHEMA_VERSION, graspforge_version=__version__, versions=_versions(),
+        schema_version=SCHEMA_VERSION, graspforge_version=__version__,
+        versions=library_versions(),
         config=config.to_dict(), config_hash=config.content_hash(), seed=config.seed,
         label_threshold=config.quality.label_threshold, out_size=config.crops.out_size,
         meshes=[mesh_name(p) for p in meshes], part=part,
@@ -306,18 +108,56 @@ def _open_output(out: Path, config: BuildConfig, meshes: list[Path],
 
 
 def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: BuildConfig,
-                   runner, progress: bool, run: BuildRun) -> None:
+                   runner: Executor, progress: bool, run: BuildRun) -> None:
     """Rewrite every shard the manifest lists that is missing or not the file it records.
 
     The shards are the objects' rows in mesh order cut every rows_per_shard rows, so shard k holds
     a known row range, and the objects whose rows overlap it are known from their datapoints
     (and, in an unfinished build, the cursor's rows of the next object). Those objects run
-    through the pipeline again on the build's executor `runner` (deterministic: the same rows), the shard is written under a new
-    name and replaces the damaged one only if its sha256 is the manifest's.
+    through the pipeline again on the build's executor `runner` (deterministic: the same rows),
+    the shard is written under a new name and replaces the damaged one only if its sha256 is the
+    manifest's.
     """
     from tqdm import tqdm
 
     start = time.perf_counter()
+    damaged = _damaged_shards(out, manifest, progress)
+    run.check_seconds = time.perf_counter() - start
+    if not damaged:
+        return
+
+    counts, object_start, shard_start = _row_ranges(out, manifest)
+    holders = {k: [i for i, n in enumerate(counts) if n and object_start[i] < shard_start[k + 1]
+                   and object_start[i + 1] > shard_start[k]] for k in damaged}
+    indices = sorted(set().union(*holders.values()))
+    _check_unchanged(out, manifest, meshes, config, indices)
+    staged = {i: staging_file(out, i, object_id_for(meshes[i], config.ingest)) for i in indices}
+    say = (lambda text: tqdm.write(text, file=sys.stderr)) if progress else (lambda text: None)
+    for k, reason in damaged.items():
+        names = ", ".join(meshes[i].name for i in holders[k])
+        say(f"{manifest.shards[k].file}: {reason}; rebuilding it from {names}")
+
+    rows_of = _rerun_objects(out, meshes, staged, indices, counts, runner, progress)
+    for k in sorted(damaged):
+        pieces = []
+        for i in holders[k]:
+            lo = max(shard_start[k], object_start[i]) - object_start[i]
+            hi = min(shard_start[k + 1], object_start[i + 1]) - object_start[i]
+            pieces.append({name: arr[lo:hi] for name, arr in rows_of[i].items()})
+        block = {name: np.concatenate([p[name] for p in pieces]) for name in FIELDS}
+        _rewrite_shard(out, manifest.shards[k], block, config)
+        run.shards_repaired.append(manifest.shards[k].file)
+        say(f"{manifest.shards[k].file}: rebuilt, sha256 matches the manifest")
+    for i in indices:
+        if i < manifest.cursor[0]:  # wholly in shards: the build does not read it again
+            staged[i].unlink(missing_ok=True)
+
+
+def _damaged_shards(out: Path, manifest: Manifest, progress: bool) -> dict[int, str]:
+    """{index in manifest.shards: what is wrong} of the shards whose size or sha256 is not the
+    manifest's; records the size of sound shards in a manifest from before sizes were kept."""
+    from tqdm import tqdm
+
     damaged = {}
     for k, entry in enumerate(tqdm(manifest.shards, desc="check shards", unit="shard",
                                    disable=not progress or not manifest.shards,
@@ -327,10 +167,12 @@ def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
             damaged[k] = reason
         elif entry.bytes is None:  # a manifest from before sizes were recorded
             entry.bytes = (out / entry.file).stat().st_size
-    run.check_seconds = time.perf_counter() - start
-    if not damaged:
-        return
+    return damaged
 
+
+def _row_ranges(out: Path, manifest: Manifest) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """(rows of each object in shards, first row of each object, first row of each shard), the
+    last two with the total row count appended; BuildError if the totals disagree."""
     counts = [o.datapoints for o in manifest.objects]
     if manifest.cursor[1]:
         counts.append(manifest.cursor[1])  # the first rows of the next object are in shards too
@@ -341,26 +183,33 @@ def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
         raise BuildError(f"--out {out}: its manifest lists {shard_start[-1]} rows in shards but "
                          f"{object_start[-1]} in objects, so damaged shards cannot be rebuilt; "
                          "build into a new --out folder.")
-    holders = {k: [i for i, n in enumerate(counts) if n and object_start[i] < shard_start[k + 1]
-                   and object_start[i + 1] > shard_start[k]] for k in damaged}
-    indices = sorted(set().union(*holders.values()))
+    return counts, object_start, shard_start
+
+
+def _check_unchanged(out: Path, manifest: Manifest, meshes: list[Path], config: BuildConfig,
+                     indices: list[int]) -> None:
+    """BuildError unless each mesh at `indices` that the manifest has a summary of still has
+    the object_id it records (the same file content)."""
     for i in indices:
         recorded = manifest.objects[i].object_id if i < len(manifest.objects) else None
         if recorded is not None and object_id_for(meshes[i], config.ingest) != recorded:
             raise BuildError(f"--meshes: {meshes[i].name} is not the file the dataset in {out} "
                              "was built from (its content changed), so its shards cannot be "
                              "rebuilt; restore the file or build into a new --out folder.")
-    staged = {i: _staging_file(out, i, object_id_for(meshes[i], config.ingest)) for i in indices}
-    say = (lambda text: tqdm.write(text, file=sys.stderr)) if progress else (lambda text: None)
-    for k, reason in damaged.items():
-        names = ", ".join(meshes[i].name for i in holders[k])
-        say(f"{manifest.shards[k].file}: {reason}; rebuilding it from {names}")
+
+
+def _rerun_objects(out: Path, meshes: list[Path], staged: dict[int, Path], indices: list[int],
+                   counts: list[int], runner: Executor,
+                   progress: bool) -> dict[int, dict[str, np.ndarray]]:
+    """{index: rows} of the objects at `indices`, on the build's executor (staged objects are
+    read, the others computed); BuildError if one now yields fewer rows than the shards hold."""
+    from tqdm import tqdm
 
     jobs = [ObjectJob(meshes[i], staged[i]) for i in indices]
     bar = tqdm(total=len(jobs), desc="repair", unit="obj", disable=not progress,
                dynamic_ncols=True)
     rows_of = {}
-    try:  # the build's own executor: staged objects are read, the others computed
+    try:
         for i, (_, rows) in zip(indices, results_in_order(runner, jobs)):
             rows_of[i] = rows
             bar.update(1)
@@ -371,30 +220,24 @@ def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
             raise BuildError(f"--meshes: {meshes[i].name} now yields fewer datapoints than the "
                              f"dataset in {out} holds of it (did it change?), so its shards "
                              "cannot be rebuilt; restore the file or build into a new --out.")
-    for k in sorted(damaged):
-        entry = manifest.shards[k]
-        pieces = []
-        for i in holders[k]:
-            lo = max(shard_start[k], object_start[i]) - object_start[i]
-            hi = min(shard_start[k + 1], object_start[i + 1]) - object_start[i]
-            pieces.append({name: arr[lo:hi] for name, arr in rows_of[i].items()})
-        block = {name: np.concatenate([p[name] for p in pieces]) for name in FIELDS}
-        target = out / entry.file
-        rebuilt = target.with_name(target.name + ".rebuilt")
-        sha = write_shard(rebuilt, block, config.crops.out_size, config.quality.label_threshold,
-                          config.shards.compression)
-        if sha != entry.sha256:
-            rebuilt.unlink()
-            raise BuildError(f"--out {out}: {entry.file} rebuilt with other bytes than the "
-                             "manifest records (this machine's package versions differ from "
-                             "the manifest's `versions`?); the damaged file is left as it was: "
-                             "build into a new --out folder.")
-        os.replace(rebuilt, target)
-        run.shards_repaired.append(entry.file)
-        say(f"{entry.file}: rebuilt, sha256 matches the manifest")
-    for i in indices:
-        if i < manifest.cursor[0]:  # wholly in shards: the build does not read it again
-            staged[i].unlink(missing_ok=True)
+    return rows_of
+
+
+def _rewrite_shard(out: Path, entry: ShardEntry, block: dict[str, np.ndarray],
+                   config: BuildConfig) -> None:
+    """Write `block` as the shard `entry` under a new name, and over the damaged file only if
+    its sha256 is the one the manifest records (else BuildError, the damaged file kept)."""
+    target = out / entry.file
+    rebuilt = target.with_name(target.name + ".rebuilt")
+    sha = write_shard(rebuilt, block, config.crops.out_size, config.quality.label_threshold,
+                      config.shards.compression)
+    if sha != entry.sha256:
+        rebuilt.unlink()
+        raise BuildError(f"--out {out}: {entry.file} rebuilt with other bytes than the "
+                         "manifest records (this machine's package versions differ from "
+                         "the manifest's `versions`?); the damaged file is left as it was: "
+                         "build into a new --out folder.")
+    os.replace(rebuilt, target)
 
 
 def check_part(part: tuple[int, int] | None, num_meshes: int | None = None) -> None:
@@ -434,7 +277,8 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
     if config.max_objects:
         meshes = meshes[: config.max_objects]
     if not meshes:
-        raise BuildError(f"--meshes {meshes_dir}: no mesh files (.obj .stl .ply .off .glb) in it.")
+        raise BuildError(f"--meshes {meshes_dir}: no mesh files "
+                         f"({' '.join(MESH_SUFFIXES)}) in it.")
     check_part(part, len(meshes))
     manifest = _open_output(out, config, meshes, part)
     if part is not None:
@@ -452,29 +296,43 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
         runner.close()
 
 
-def _build_objects(out: Path, manifest: Manifest, meshes: list[Path], config: BuildConfig,
-                   runner, progress: bool, run: BuildRun) -> dict:
-    """Repair damaged shards, then run the objects after the manifest's cursor through `runner`
-    and append their rows to the shards in mesh order; returns the finished manifest."""
-    from tqdm import tqdm
+class ShardCursor:
+    """The manifest's cursor kept in step with the shards as the objects' rows go in.
 
-    _repair_shards(out, manifest, meshes, config, runner, progress, run)
+    `add` appends one object's rows (after its summary) to the shard writer; each shard the
+    writer completes moves the cursor past that shard's rows and saves the manifest, and the
+    staging files of the objects then wholly in shards are removed. Its state is what a resumed
+    build would find: `summaries` of the objects taken so far (those before the cursor are the
+    manifest's), `unwritten` [object index, its rows, rows not yet in a shard] in mesh order,
+    and `consumed`, the index after the last object taken.
+    """
 
-    first, skip_rows = manifest.cursor
-    # Objects before the cursor's are in the shards already; their summaries are in the manifest.
-    summaries: list[ObjectSummary] = manifest.objects[:first]
-    ids = [object_id_for(p, config.ingest) for p in meshes]
-    staged = {i: _staging_file(out, i, ids[i]) for i in range(first, len(meshes))}
+    def __init__(self, out: Path, manifest: Manifest, config: BuildConfig,
+                 staged: dict[int, Path]):
+        self.out, self.manifest, self.staged = out, manifest, staged
+        self.first = manifest.cursor[0]
+        # Objects before the cursor's are in the shards already, their summaries in the manifest.
+        self.summaries: list[ObjectSummary] = manifest.objects[:self.first]
+        self.unwritten: list[list[int]] = []
+        self.consumed = self.first  # objects before this one are read from staging
+        self.writer = ShardWriter(out, config.shards.rows_per_shard, config.crops.out_size,
+                                  config.quality.label_threshold, config.shards.compression,
+                                  entries=manifest.shards, on_shard=self.shard_written)
 
-    unwritten: list[list[int]] = []  # [object index, its rows, rows not yet in a shard], in order
-    consumed = first  # objects before this one are read from staging
-    produced = 0
-    started = time.perf_counter()
-    bar = tqdm(total=len(meshes), initial=first, unit="obj", disable=not progress,
-               desc="objects", dynamic_ncols=True)
+    def add(self, index: int, summary: ObjectSummary, rows: dict[str, np.ndarray] | None,
+            start_row: int = 0) -> None:
+        """Take the object at `index` (the next in mesh order): its summary, and its rows from
+        `start_row` on (the earlier ones are in shards already)."""
+        self.summaries.append(summary)
+        self.consumed = index + 1
+        if rows is not None and len(rows["label"]) > start_row:
+            n = len(rows["label"])
+            self.unwritten.append([index, n, n - start_row])
+            self.writer.append({name: arr[start_row:] for name, arr in rows.items()})
 
-    def record(entry: ShardEntry) -> None:
+    def shard_written(self, entry: ShardEntry) -> None:
         """After every shard: move the cursor past its rows and save the manifest."""
+        manifest, unwritten = self.manifest, self.unwritten
         written = entry.rows
         while written:
             step = min(written, unwritten[0][2])
@@ -483,42 +341,56 @@ def _build_objects(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
             if unwritten[0][2] == 0:
                 unwritten.pop(0)
         manifest.cursor = ((unwritten[0][0], unwritten[0][1] - unwritten[0][2]) if unwritten
-                           else (consumed, 0))
-        manifest.objects = summaries[: manifest.cursor[0]]
-        manifest.shards = list(writer.entries)
+                           else (self.consumed, 0))
+        manifest.objects = self.summaries[: manifest.cursor[0]]
+        manifest.shards = list(self.writer.entries)
         manifest.update_totals()
-        manifest.write(out)
-        for done in range(first, manifest.cursor[0]):  # wholly in shards: staging not needed
-            staged[done].unlink(missing_ok=True)
+        manifest.write(self.out)
+        for done in range(self.first, manifest.cursor[0]):  # wholly in shards: staging not needed
+            self.staged[done].unlink(missing_ok=True)
 
-    writer = ShardWriter(out, config.shards.rows_per_shard, config.crops.out_size,
-                         config.quality.label_threshold, config.shards.compression,
-                         entries=manifest.shards, on_shard=record)
+    def finish(self) -> None:
+        """Write the remaining rows as the last, shorter shard and save the complete manifest."""
+        self.writer.close()
+        manifest = self.manifest
+        manifest.objects = self.summaries
+        manifest.cursor = (self.consumed, 0)
+        manifest.shards = list(self.writer.entries)
+        manifest.update_totals()
+        manifest.complete = True
+        manifest.write(self.out)
+
+
+def _build_objects(out: Path, manifest: Manifest, meshes: list[Path], config: BuildConfig,
+                   runner: Executor, progress: bool, run: BuildRun) -> dict:
+    """Repair damaged shards, then run the objects after the manifest's cursor through `runner`
+    and append their rows to the shards in mesh order; returns the finished manifest."""
+    from tqdm import tqdm
+
+    _repair_shards(out, manifest, meshes, config, runner, progress, run)
+
+    first, skip_rows = manifest.cursor
+    ids = [object_id_for(p, config.ingest) for p in meshes]
+    staged = {i: staging_file(out, i, ids[i]) for i in range(first, len(meshes))}
+    cursor = ShardCursor(out, manifest, config, staged)
+    produced = 0
+    started = time.perf_counter()
+    bar = tqdm(total=len(meshes), initial=first, unit="obj", disable=not progress,
+               desc="objects", dynamic_ncols=True)
     jobs = [ObjectJob(meshes[i], staged[i]) for i in range(first, len(meshes))]
     try:
         for i, (summary, rows) in enumerate(results_in_order(runner, jobs), start=first):
-            summaries.append(summary)
-            consumed = i + 1
+            start_row = skip_rows if i == first else 0
+            cursor.add(i, summary, rows, start_row)
             if rows is not None:
-                start_row = skip_rows if i == first else 0
-                n = len(rows["label"])
-                if n > start_row:
-                    unwritten.append([i, n, n - start_row])
-                    writer.append({name: arr[start_row:] for name, arr in rows.items()})
-                produced += n - start_row
+                produced += len(rows["label"]) - start_row
             bar.update(1)
             elapsed = max(time.perf_counter() - started, 1e-9)
             bar.set_postfix(datapoints=produced, dps=f"{produced / elapsed:.0f}/s")
-        writer.close()  # the remaining rows form the last, shorter shard
+        cursor.finish()
     finally:
         bar.close()
 
-    manifest.objects = summaries
-    manifest.cursor = (len(meshes), 0)
-    manifest.shards = list(writer.entries)
-    manifest.update_totals()
-    manifest.complete = True
-    manifest.write(out)
     shutil.rmtree(out / STAGING, ignore_errors=True)
     run.objects_built, run.datapoints_written = len(meshes) - first, produced
     return manifest.to_dict()

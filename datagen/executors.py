@@ -19,26 +19,23 @@ from __future__ import annotations
 
 import logging
 import os
-import secrets
-import shutil
-import signal
 import socket
-import subprocess
-import sys
 import tempfile
-import time
 import uuid
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Any, Iterable, Iterator, Protocol
 
 import numpy as np
 
+from . import __version__
+from .config import BuildConfig
 from .manifest import ObjectSummary
+from .pipeline import BuildError, library_versions, object_datapoints
+from .staging import STAGING, read_staged, write_staged
 
 # A Ray task whose worker process or node dies is run again, up to this many times, on any node.
 # Errors raised by the pipeline itself are not retried: they would fail again the same way.
@@ -58,14 +55,42 @@ class ObjectJob:
     staging: Path
 
 
-def results_in_order(executor, jobs: Iterable[ObjectJob]) -> Iterator[tuple[ObjectSummary, Rows | None]]:
+class Executor(Protocol):
+    """What the build needs of an executor (LocalProcesses, RayTasks; listed in EXECUTORS).
+
+    `results_in_order` submits jobs and reads their results in job order, at most `window`
+    submitted and not yet read; `datagen build` opens an executor from its flags and closes it
+    when the build ends, also after an error.
+    """
+
+    window: int  # jobs in flight at most
+
+    @classmethod
+    def check_flags(cls, address: str | None, workers: int | None) -> None:
+        """Raise BuildError unless --address and --workers fit this executor (before `open`)."""
+
+    @classmethod
+    def open(cls, config: BuildConfig, out: Path, workers: int,
+             address: str | None) -> Executor:
+        """The executor of a build into `out` with `workers` (and the Ray `address`)."""
+
+    def submit(self, job: ObjectJob) -> Any:
+        """Start the job; returns the handle `result` takes."""
+
+    def result(self, job: ObjectJob, handle: Any) -> tuple[ObjectSummary, Rows | None] | None:
+        """Wait for the job: its (summary, rows), or None when they are in its staging file."""
+
+    def close(self) -> None:
+        """Stop the workers this executor started."""
+
+
+def results_in_order(executor: Executor,
+                     jobs: Iterable[ObjectJob]) -> Iterator[tuple[ObjectSummary, Rows | None]]:
     """(summary, rows or None) of each job, in the order of `jobs`.
 
     A job whose staging file exists already (from an interrupted build) is read, not computed.
     At most `executor.window` jobs are in flight: the next one is submitted as each is read.
     """
-    from .build import _read_staged
-
     jobs = iter(jobs)
     pending: deque = deque()
 
@@ -80,7 +105,12 @@ def results_in_order(executor, jobs: Iterable[ObjectJob]) -> Iterator[tuple[Obje
         job, handle = pending.popleft()
         result = None if handle is None else executor.result(job, handle)
         submit_next()
-        yield result if result is not None else _read_staged(job.staging)
+        yield result if result is not None else read_staged(job.staging)
+
+
+def stage_object(path: str, config: BuildConfig, staging: str) -> None:
+    """Local worker: process one object and write its summary and rows to the staging file."""
+    write_staged(staging, *object_datapoints(path, config))
 
 
 class LocalProcesses:
@@ -92,19 +122,25 @@ class LocalProcesses:
         self.window = WINDOW_PER_WORKER * workers
         self.pool = ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
 
-    def submit(self, job: ObjectJob):
-        from .build import _stage_object
+    @classmethod
+    def check_flags(cls, address: str | None, workers: int | None) -> None:
+        if address is not None:
+            raise BuildError("--address is the Ray cluster to run on; give it with "
+                             "--executor ray.")
 
+    @classmethod
+    def open(cls, config, out: Path, workers: int, address: str | None) -> LocalProcesses:
+        return cls(config, workers)
+
+    def submit(self, job: ObjectJob):
         if self.pool is None:
             return job  # computed in result(), in this process
-        return self.pool.submit(_stage_object, str(job.mesh), self.config, str(job.staging))
+        return self.pool.submit(stage_object, str(job.mesh), self.config, str(job.staging))
 
     def result(self, job: ObjectJob, handle) -> None:
         """Wait for the job; its rows are then in its staging file (returns None)."""
-        from .build import _stage_object
-
         if self.pool is None:
-            _stage_object(str(job.mesh), self.config, str(job.staging))
+            stage_object(str(job.mesh), self.config, str(job.staging))
         else:
             handle.result()
 
@@ -114,8 +150,6 @@ class LocalProcesses:
 
 
 def _import_ray():
-    from .build import BuildError
-
     try:
         import ray
     except ImportError:
@@ -128,10 +162,7 @@ def _import_ray():
 def _software() -> dict:
     """graspforge's version and those of the libraries the rows depend on (as in the manifest;
     not Python's, whose minor version Ray itself requires to be the same on every node)."""
-    from . import __version__
-    from .build import _versions
-
-    libraries = {k: v for k, v in _versions().items() if k != "python"}
+    libraries = {k: v for k, v in library_versions().items() if k != "python"}
     return {"graspforge": __version__, **libraries}
 
 
@@ -142,8 +173,6 @@ def _ray_object(mesh_name: str, mesh_bytes: bytes, driver_path: str, config, sta
     Writes the staging file and returns None when this node sees the driver's output folder
     (`token` exists); returns (summary as a dict, rows or None) otherwise.
     """
-    from .build import BuildError, _write_staged, object_datapoints
-
     here = _software()
     different = {k: (v, here.get(k)) for k, v in software.items() if here.get(k) != v}
     if different:
@@ -158,7 +187,7 @@ def _ray_object(mesh_name: str, mesh_bytes: bytes, driver_path: str, config, sta
     if summary.reason:  # a reader's error message may quote the path it read
         summary.reason = summary.reason.replace(str(path), driver_path)
     if os.path.exists(token):
-        _write_staged(staging, summary, rows)
+        write_staged(staging, summary, rows)
         return None
     return summary.to_dict(), rows
 
@@ -168,8 +197,6 @@ class RayTasks:
     instance started here with `workers` CPUs when address is None)."""
 
     def __init__(self, config, out: Path, address: str | None, workers: int):
-        from .build import STAGING
-
         ray = self.ray = _import_ray()
         # The workers' output goes to the Ray logs of their node, not over the progress bar.
         quiet = {"log_to_driver": False, "logging_level": logging.WARNING}
@@ -185,14 +212,25 @@ class RayTasks:
         self.token = out / STAGING / f"shared-{uuid.uuid4().hex}"
         self.token.write_text("a node that sees this file writes its staging files here\n")
 
+    @classmethod
+    def check_flags(cls, address: str | None, workers: int | None) -> None:
+        _import_ray()
+        if address is not None and workers is not None:
+            raise BuildError("--workers is for a build on this machine; a Ray cluster (--address) "
+                             "runs one object per CPU of its nodes (ray start --num-cpus N).")
+        if address is not None:
+            _check_reachable(address)
+
+    @classmethod
+    def open(cls, config, out: Path, workers: int, address: str | None) -> RayTasks:
+        return cls(config, out, address, workers)
+
     def submit(self, job: ObjectJob):
         return self.task.remote(job.mesh.name, job.mesh.read_bytes(), str(job.mesh),
                                 self.config, str(job.staging), str(self.token), _software())
 
     def result(self, job: ObjectJob, handle) -> tuple[ObjectSummary, Rows | None] | None:
         """The object's (summary, rows), or None when the task wrote its staging file."""
-        from .build import BuildError, _write_staged
-
         ray = self.ray
         try:
             returned = ray.get(handle)
@@ -209,7 +247,7 @@ class RayTasks:
         if returned is None:
             return None
         summary, rows = ObjectSummary.from_dict(returned[0]), returned[1]
-        _write_staged(job.staging, summary, rows)
+        write_staged(job.staging, summary, rows)
         return summary, rows
 
     def close(self) -> None:
@@ -218,27 +256,8 @@ class RayTasks:
             self.ray.shutdown()
 
 
-def check_executor(kind: str, address: str | None, workers: int | None) -> None:
-    """Raise BuildError unless the executor flags fit together (and Ray is there for "ray")."""
-    from .build import BuildError
-
-    if kind not in ("local", "ray"):
-        raise BuildError(f"--executor {kind}: give local or ray.")
-    if kind == "local" and address is not None:
-        raise BuildError("--address is the Ray cluster to run on; give it with --executor ray.")
-    if kind == "ray":
-        _import_ray()
-        if address is not None and workers is not None:
-            raise BuildError("--workers is for a build on this machine; a Ray cluster (--address) "
-                             "runs one object per CPU of its nodes (ray start --num-cpus N).")
-        if address is not None:
-            _check_reachable(address)
-
-
 def _check_reachable(address: str) -> None:
     """Raise BuildError unless something listens at HOST:PORT (ray.init would wait for minutes)."""
-    from .build import BuildError
-
     host, _, port = address.rpartition(":")
     if not (host and port.isdigit()):
         raise BuildError(f"--address {address}: give the head node's HOST:PORT, as printed by "
@@ -250,113 +269,21 @@ def _check_reachable(address: str) -> None:
                          "start one with ray start --head, or fix the address.") from None
 
 
-def open_executor(kind: str, config, out: Path, workers: int, address: str | None = None):
+# `datagen build --executor KIND`: the one list of executors, read by the CLI's choices,
+# check_executor and open_executor. A new executor is a class with the Executor methods and a
+# line here.
+EXECUTORS: dict[str, type[Executor]] = {"local": LocalProcesses, "ray": RayTasks}
+
+
+def check_executor(kind: str, address: str | None, workers: int | None) -> None:
+    """Raise BuildError unless the executor flags fit together (and Ray is there for "ray")."""
+    if kind not in EXECUTORS:
+        raise BuildError(f"--executor {kind}: give {' or '.join(EXECUTORS)}.")
+    EXECUTORS[kind].check_flags(address, workers)
+
+
+def open_executor(kind: str, config, out: Path, workers: int,
+                  address: str | None = None) -> Executor:
     """The executor for `datagen build --executor KIND` (checked by check_executor); the caller
     closes it."""
-    if kind == "ray":
-        return RayTasks(config, out, address, workers)
-    return LocalProcesses(config, workers)
-
-
-def _client_server_port() -> list[str]:
-    """`--ray-client-server-port` on a free port where the Ray Client server can start at all:
-    plain `pip install ray` lacks its dependencies, and `ray start` then refuses the flag."""
-    try:  # a private helper of Ray's, the check `ray start` itself makes (Ray 2.61)
-        from ray._private.utils import get_ray_client_dependency_error
-    except ImportError:
-        return []  # without the flag, a Ray that can run the client server uses its port 10001
-    if get_ray_client_dependency_error() is not None:
-        return []
-    return ["--ray-client-server-port", str(_free_port())]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@contextmanager
-def local_ray_nodes(count: int = 2, cpus_per_node: int = 1,
-                    object_store_mb: int = 100) -> Iterator[tuple[str, list[subprocess.Popen]]]:
-    """A Ray cluster of `count` nodes on 127.0.0.1 (for tests and benchmarks); yields its
-    address and the `ray start --block` process of each node (head first).
-
-    Each node's processes form a process group of their own, in a temporary folder of their own;
-    both are removed when the block ends, also after an error, without touching other Ray
-    instances on the machine (which `ray stop` would).
-    """
-    temp_dir = tempfile.mkdtemp(prefix="gf-ray-", dir="/tmp")  # short: Ray's socket paths
-    port = _free_port()
-    address = f"127.0.0.1:{port}"
-    common = ["--num-cpus", str(cpus_per_node), "--object-store-memory",
-              str(object_store_mb * 2**20), "--disable-usage-stats", "--block",
-              "--node-ip-address", "127.0.0.1", "--temp-dir", temp_dir]
-    # Ray's token authentication: a token of this cluster's own, for its nodes and for the
-    # drivers started in the block (they inherit this process's environment).
-    saved = {name: os.environ.get(name) for name in ("RAY_AUTH_TOKEN", "RAY_USAGE_STATS_ENABLED")}
-    os.environ.update(RAY_AUTH_TOKEN=secrets.token_hex(32), RAY_USAGE_STATS_ENABLED="0")
-    ray_cli = [sys.executable, "-m", "ray.scripts.scripts", "start"]
-    nodes: list[subprocess.Popen] = []
-    try:
-        # Free ports for what would otherwise take a fixed one, which another Ray instance on
-        # the machine may hold.
-        head = ray_cli + ["--head", "--port", str(port), "--include-dashboard", "false",
-                          "--dashboard-port", str(_free_port()), *_client_server_port()]
-        for index in range(count):
-            command = (head if index == 0 else ray_cli + ["--address", address]) + common + [
-                "--dashboard-agent-listen-port", str(_free_port())]
-            log = Path(temp_dir) / f"ray-start-{index}.log"
-            with open(log, "wb") as handle:
-                nodes.append(subprocess.Popen(command, start_new_session=True, stdout=handle,
-                                              stderr=subprocess.STDOUT))
-            _wait_for_nodes(address, len(nodes), nodes[-1], log)
-        yield address, nodes
-    finally:
-        for node in reversed(nodes):
-            _stop_group(node)
-        shutil.rmtree(temp_dir, ignore_errors=True)
-        for name, value in saved.items():
-            if value is None:
-                os.environ.pop(name, None)
-            else:
-                os.environ[name] = value
-
-
-def _wait_for_nodes(address: str, count: int, starting: subprocess.Popen, log: Path,
-                    timeout: float = 120.0) -> None:
-    """Block until the cluster at `address` has `count` live nodes; the error of a node that
-    does not come up ends with the last lines of its `ray start` output (`log`)."""
-    check = ("import ray, sys; ray.init(address=sys.argv[1], log_to_driver=False); "
-             "print('alive nodes:', sum(n['Alive'] for n in ray.nodes()))")
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if starting.poll() is not None:
-            tail = log.read_text(errors="replace").strip().splitlines()[-15:]
-            raise RuntimeError(f"ray start exited with status {starting.returncode}:\n"
-                               + "\n".join(tail))
-        try:  # ray.init can wait minutes for a head that is still starting: bound each try
-            done = subprocess.run([sys.executable, "-c", check, address], capture_output=True,
-                                  text=True, timeout=min(max(deadline - time.monotonic(), 1.0), 30.0))
-        except subprocess.TimeoutExpired:
-            continue
-        if done.returncode == 0 and int(done.stdout.split("alive nodes:")[-1].split()[0]) >= count:
-            return
-        time.sleep(1.0)
-    tail = log.read_text(errors="replace").strip().splitlines()[-15:]
-    raise RuntimeError(f"the Ray cluster at {address} did not reach {count} nodes in {timeout} s:\n"
-                       + "\n".join(tail))
-
-
-def _stop_group(node: subprocess.Popen, grace: float = 5.0) -> None:
-    """SIGTERM the node's process group (`ray start --block` then stops its processes), then
-    SIGKILL whatever of the group is left."""
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        try:
-            os.killpg(node.pid, sig)
-        except ProcessLookupError:
-            return
-        try:
-            node.wait(timeout=grace)
-        except subprocess.TimeoutExpired:
-            pass
+    return EXECUTORS[kind].open(config, out, workers, address)

@@ -7,10 +7,11 @@ import sys
 
 import pytest
 
-from datagen.build import BuildError, _write_staged, build_dataset
+from datagen.build import BuildError, build_dataset
 from datagen.config import from_dict
 from datagen.executors import ObjectJob, check_executor, results_in_order
 from datagen.manifest import ObjectSummary
+from datagen.staging import write_staged
 
 
 class RecordingExecutor:
@@ -48,7 +49,7 @@ def test_results_in_mesh_order_with_at_most_window_in_flight(tmp_path):
 
 def test_staged_objects_are_read_not_computed(tmp_path):
     jobs = [ObjectJob(tmp_path / f"{i}.obj", tmp_path / f"staged-{i}.h5") for i in range(4)]
-    _write_staged(jobs[1].staging, ObjectSummary(name="1", file="1.obj", reason="staged"), None)
+    write_staged(jobs[1].staging, ObjectSummary(name="1", file="1.obj", reason="staged"), None)
     executor = RecordingExecutor(window=2)
     results = list(results_in_order(executor, jobs))
     assert executor.submitted == [0, 2, 3]
@@ -80,3 +81,27 @@ def test_a_node_with_other_library_versions_is_refused(meshes, tmp_path):
         _ray_object("jenga.obj", (meshes / "jenga.obj").read_bytes(), str(meshes / "jenga.obj"),
                     from_dict({}), str(tmp_path / "staged.h5"), str(tmp_path / "token"), driver)
     assert not (tmp_path / "staged.h5").exists()
+
+
+def test_an_executor_added_to_the_list_is_offered_checked_and_opened(monkeypatch, tmp_path):
+    """EXECUTORS is the one list: the CLI's --executor choices, check_executor and
+    open_executor all read it."""
+    from datagen.cli import _parser
+    from datagen.executors import EXECUTORS, LocalProcesses, open_executor
+
+    class Inline(LocalProcesses):
+        """Local processes under another name."""
+
+    build = ["build", "--meshes", "m", "--out", "o", "--executor"]
+    with pytest.raises(SystemExit):
+        _parser().parse_args(build + ["inline"])
+    monkeypatch.setitem(EXECUTORS, "inline", Inline)
+    assert _parser().parse_args(build + ["inline"]).executor == "inline"
+    check_executor("inline", None, 1)
+    with pytest.raises(BuildError, match="--address"):
+        check_executor("inline", "127.0.0.1:6379", None)
+    runner = open_executor("inline", from_dict({}), tmp_path, 1)
+    try:
+        assert type(runner) is Inline and runner.window == 2
+    finally:
+        runner.close()

@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagen.build import build_dataset, object_datapoints
+from datagen.build import build_dataset
 from datagen.config import from_dict
+from datagen.pipeline import object_datapoints
 from datagen.schema import FIELDS
 from datagen.shards import file_sha256, read_manifest
 
@@ -37,7 +38,7 @@ EIGHT_MESHES = ("bread.stl", "can.stl", "domino.obj", "duck.obj", "jenga.obj", "
 @pytest.fixture(scope="module")
 def cluster():
     """(address, [head node, worker node]) of a 1-CPU head and a 1-CPU worker on 127.0.0.1."""
-    from datagen.executors import local_ray_nodes
+    from ray_cluster import local_ray_nodes
 
     with local_ray_nodes(count=2, cpus_per_node=1, object_store_mb=100) as (address, nodes):
         yield address, nodes

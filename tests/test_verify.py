@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import datagen.build
+import datagen.executors
 from datagen.build import BuildRun, build_dataset
 from datagen.cli import main
 from datagen.config import from_dict
@@ -129,8 +130,8 @@ def test_damaged_shard_is_named_then_rebuilt_byte_identical(meshes, reference, c
 
     # The rerun rebuilds exactly the objects whose rows shard 1 holds.
     staged = []
-    stage = datagen.build._stage_object
-    monkeypatch.setattr(datagen.build, "_stage_object",
+    stage = datagen.executors.stage_object
+    monkeypatch.setattr(datagen.executors, "stage_object",
                         lambda path, *args: (staged.append(Path(path).name), stage(path, *args)))
     untouched = {e["file"]: (copy / e["file"]).stat().st_mtime_ns for e in shards
                  if e["file"] != SHARD_1}
@@ -327,14 +328,14 @@ def test_damaged_shard_of_an_interrupted_build_is_rebuilt_on_resume(meshes, tmp_
     assert written >= 2 * size and counts[0] < written, "the test needs two shards before jenga"
     cursor = (2, written - counts[0])  # in duck, which did not fit whole
     out = tmp_path / "data"
-    stage = datagen.build._stage_object
+    stage = datagen.executors.stage_object
 
     def stop_at_jenga(path, *args):
         if Path(path).name == "jenga.obj":
             raise KeyboardInterrupt
         stage(path, *args)
 
-    monkeypatch.setattr(datagen.build, "_stage_object", stop_at_jenga)
+    monkeypatch.setattr(datagen.executors, "stage_object", stop_at_jenga)
     with pytest.raises(KeyboardInterrupt):
         build_dataset(meshes, out, config, workers=1, progress=False)
     manifest = read_manifest(out)
@@ -346,7 +347,7 @@ def test_damaged_shard_of_an_interrupted_build_is_rebuilt_on_resume(meshes, tmp_
     _flip_byte(out / SHARD_1)
     assert verify_dataset(out).damaged == [SHARD_1]
     staged = []
-    monkeypatch.setattr(datagen.build, "_stage_object",
+    monkeypatch.setattr(datagen.executors, "stage_object",
                         lambda path, *args: (staged.append(Path(path).name), stage(path, *args)))
     run = BuildRun()
     build_dataset(meshes, out, config, workers=1, progress=False, run=run)
