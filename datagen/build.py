@@ -24,12 +24,14 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from . import __version__
 from .config import BuildConfig, validate
 from .executors import Executor, ObjectJob, check_executor, open_executor, results_in_order
 from .ingest import MESH_SUFFIXES, list_meshes, object_id_for
+from .machine import describe, node_name, platform_key, platform_record
 from .manifest import Manifest, ObjectSummary, ShardEntry, mesh_name
 from .pipeline import BuildError, library_versions
 from .schema import FIELDS, MANIFEST_NAME, SCHEMA_VERSION, SHARD_DIR
@@ -45,6 +47,8 @@ class BuildRun:
     objects_built: int = 0  # objects taken past the cursor (computed, or read back from staging)
     datapoints_written: int = 0  # rows added to the dataset (not counting repaired shards)
     shards_repaired: list[str] = field(default_factory=list)  # rewritten from rebuilt objects
+    # of those, the ones rewritten with this platform's bytes (--repair-on-this-platform)
+    shards_rewritten_here: list[str] = field(default_factory=list)
     check_seconds: float = 0.0  # size and sha256 of the shards already written
 
 
@@ -108,7 +112,8 @@ def _open_output(out: Path, config: BuildConfig, meshes: list[Path],
 
 
 def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: BuildConfig,
-                   runner: Executor, progress: bool, run: BuildRun) -> None:
+                   runner: Executor, progress: bool, run: BuildRun,
+                   repair_platform: bool = False) -> None:
     """Rewrite every shard the manifest lists that is missing or not the file it records.
 
     The shards are the objects' rows in mesh order cut every rows_per_shard rows, so shard k holds
@@ -116,7 +121,9 @@ def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
     (and, in an unfinished build, the cursor's rows of the next object). Those objects run
     through the pipeline again on the build's executor `runner` (deterministic: the same rows),
     the shard is written under a new name and replaces the damaged one only if its sha256 is the
-    manifest's.
+    manifest's. Where it is not because the objects were computed on another platform,
+    `repair_platform` rewrites their shards with this platform's rows (`_repair_on_this_platform`);
+    otherwise BuildError says so and what to do.
     """
     from tqdm import tqdm
 
@@ -138,19 +145,113 @@ def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
         say(f"{manifest.shards[k].file}: {reason}; rebuilding it from {names}")
 
     rows_of = _rerun_objects(out, meshes, staged, indices, counts, runner, progress)
-    for k in sorted(damaged):
-        pieces = []
-        for i in holders[k]:
-            lo = max(shard_start[k], object_start[i]) - object_start[i]
-            hi = min(shard_start[k + 1], object_start[i + 1]) - object_start[i]
-            pieces.append({name: arr[lo:hi] for name, arr in rows_of[i].items()})
-        block = {name: np.concatenate([p[name] for p in pieces]) for name in FIELDS}
-        _rewrite_shard(out, manifest.shards[k], block, config)
-        run.shards_repaired.append(manifest.shards[k].file)
-        say(f"{manifest.shards[k].file}: rebuilt, sha256 matches the manifest")
+    rebuilt = {k: _write_rebuilt(out, manifest.shards[k],
+                                 _shard_block(k, holders[k], rows_of, object_start, shard_start),
+                                 config) for k in sorted(damaged)}
+    differ = [k for k, (_, sha) in rebuilt.items() if sha != manifest.shards[k].sha256]
+    if differ:
+        for path, _ in rebuilt.values():
+            path.unlink()
+        _refuse_other_bytes(out, manifest, [manifest.shards[k].file for k in differ],
+                            sorted({i for k in differ for i in holders[k]}), repair_platform)
+        _repair_on_this_platform(out, manifest, indices, rows_of, counts, object_start,
+                                 shard_start, config, say, run)
+    else:
+        for k, (path, _) in rebuilt.items():
+            os.replace(path, out / manifest.shards[k].file)
+            run.shards_repaired.append(manifest.shards[k].file)
+            say(f"{manifest.shards[k].file}: rebuilt, sha256 matches the manifest")
     for i in indices:
         if i < manifest.cursor[0]:  # wholly in shards: the build does not read it again
             staged[i].unlink(missing_ok=True)
+
+
+def _shard_block(k: int, holders: list[int], rows_of: dict, object_start: np.ndarray,
+                 shard_start: np.ndarray, old: Path | None = None) -> dict[str, np.ndarray]:
+    """The rows of shard k: each holder's slice of its rows in `rows_of`, or, for a holder not
+    in `rows_of`, its slice of the existing shard file `old`."""
+    pieces = []
+    for i in holders:
+        lo = max(shard_start[k], object_start[i]) - object_start[i]
+        hi = min(shard_start[k + 1], object_start[i + 1]) - object_start[i]
+        if i in rows_of:
+            pieces.append({name: arr[lo:hi] for name, arr in rows_of[i].items()})
+        else:
+            at = object_start[i] + lo - shard_start[k]  # where the slice lies in the shard
+            with h5py.File(old, "r") as f:
+                pieces.append({name: f[name][at:at + hi - lo] for name in FIELDS})
+    return {name: np.concatenate([p[name] for p in pieces]) for name in FIELDS}
+
+
+def _refuse_other_bytes(out: Path, manifest: Manifest, files: list[str], objects: list[int],
+                        repair_platform: bool) -> None:
+    """BuildError when rebuilt shards have other bytes than the manifest records, unless they
+    were computed on another platform and `repair_platform` says to rewrite them here."""
+    here = platform_key()
+    origins = sorted({manifest.objects[i].platform or "unrecorded" for i in objects
+                      if i < len(manifest.objects)})
+    names = ", ".join(files)
+    if origins == [here]:
+        raise BuildError(f"--out {out}: {names} rebuilt on the platform that built it with other "
+                         "bytes than the manifest records (have the packages changed since? "
+                         "compare the manifest's `versions`); the damaged files are left as they "
+                         "were: build into a new --out folder.")
+    if not repair_platform:
+        where = "; ".join(f"{key} ({describe(manifest.platforms[key])})"
+                          if key in manifest.platforms else key for key in origins)
+        raise BuildError(f"--out {out}: {names} rebuilt here with other bytes than the manifest "
+                         f"records, because its objects were computed on another platform ({where}) "
+                         f"than this one ({here}: {describe(platform_record())}), whose "
+                         "floating-point kernels differ in the last bits; rerun the same command "
+                         "with --repair-on-this-platform to rebuild those objects' rows here and "
+                         "rewrite their shards (the old sha256 stays in the manifest's history), "
+                         "or repair on a machine like the one that built it. The damaged files "
+                         "are left as they were.")
+
+
+def _repair_on_this_platform(out: Path, manifest: Manifest, indices: list[int], rows_of: dict,
+                             counts: list[int], object_start: np.ndarray, shard_start: np.ndarray,
+                             config: BuildConfig, say, run: BuildRun) -> None:
+    """Rewrite every shard holding rows of the objects at `indices` with their rows computed
+    here, so each object's rows come from one platform; the entries' old sha256 and size go to
+    their `history`, the objects' summaries and the totals follow the new labels."""
+    for i in indices:
+        if i < len(manifest.objects) and len(rows_of[i]["label"]) != counts[i]:
+            raise BuildError(f"--out {out}: {manifest.objects[i].file} gives "
+                             f"{len(rows_of[i]['label'])} datapoints on this platform where the "
+                             f"dataset holds {counts[i]}, so every shard after it would move; "
+                             "build into a new --out folder.")
+    rerun = set(indices)
+    shards = [k for k in range(len(manifest.shards))
+              if any(object_start[i] < shard_start[k + 1] and object_start[i + 1] > shard_start[k]
+                     for i in rerun)]
+    here = platform_key()
+    for k in shards:
+        entry = manifest.shards[k]
+        holders = [i for i, n in enumerate(counts) if n and object_start[i] < shard_start[k + 1]
+                   and object_start[i + 1] > shard_start[k]]
+        block = _shard_block(k, holders, {i: rows_of[i] for i in holders if i in rerun},
+                             object_start, shard_start, old=out / entry.file)
+        path, sha = _write_rebuilt(out, entry, block, config)
+        if sha != entry.sha256:
+            origins = sorted({manifest.objects[i].platform or "unrecorded" for i in holders
+                              if i < len(manifest.objects)})
+            entry.history.append({"sha256": entry.sha256, "bytes": entry.bytes,
+                                  "platform": ", ".join(origins)})
+            entry.sha256, entry.bytes = sha, path.stat().st_size
+        os.replace(path, out / entry.file)
+        run.shards_repaired.append(entry.file)
+        run.shards_rewritten_here.append(entry.file)
+        say(f"{entry.file}: rewritten with rows computed on this platform ({here})")
+    manifest.platforms.setdefault(here, platform_record())
+    for i in indices:
+        if i < len(manifest.objects):
+            summary, labels = manifest.objects[i], rows_of[i]["label"]
+            summary.positives = int(labels.sum())
+            summary.positive_rate = summary.positives / len(labels)
+            summary.platform, summary.node = here, node_name()
+    manifest.update_totals()
+    manifest.write(out)
 
 
 def _damaged_shards(out: Path, manifest: Manifest, progress: bool) -> dict[int, str]:
@@ -223,21 +324,14 @@ def _rerun_objects(out: Path, meshes: list[Path], staged: dict[int, Path], indic
     return rows_of
 
 
-def _rewrite_shard(out: Path, entry: ShardEntry, block: dict[str, np.ndarray],
-                   config: BuildConfig) -> None:
-    """Write `block` as the shard `entry` under a new name, and over the damaged file only if
-    its sha256 is the one the manifest records (else BuildError, the damaged file kept)."""
+def _write_rebuilt(out: Path, entry: ShardEntry, block: dict[str, np.ndarray],
+                   config: BuildConfig) -> tuple[Path, str]:
+    """Write `block` as shard `entry` under a new name beside it; (that path, its sha256)."""
     target = out / entry.file
     rebuilt = target.with_name(target.name + ".rebuilt")
     sha = write_shard(rebuilt, block, config.crops.out_size, config.quality.label_threshold,
                       config.shards.compression)
-    if sha != entry.sha256:
-        rebuilt.unlink()
-        raise BuildError(f"--out {out}: {entry.file} rebuilt with other bytes than the "
-                         "manifest records (this machine's package versions differ from "
-                         "the manifest's `versions`?); the damaged file is left as it was: "
-                         "build into a new --out folder.")
-    os.replace(rebuilt, target)
+    return rebuilt, sha
 
 
 def check_part(part: tuple[int, int] | None, num_meshes: int | None = None) -> None:
@@ -256,7 +350,8 @@ def check_part(part: tuple[int, int] | None, num_meshes: int | None = None) -> N
 def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
                   workers: int | None = None, progress: bool = True,
                   part: tuple[int, int] | None = None, executor: str = "local",
-                  address: str | None = None, run: BuildRun | None = None) -> dict:
+                  address: str | None = None, run: BuildRun | None = None,
+                  repair_platform: bool = False) -> dict:
     """Build (or resume) the dataset in `out` from the meshes in `meshes_dir`; returns the manifest.
 
     A resumed build first checks the size and sha256 of every shard the manifest lists and
@@ -269,6 +364,9 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
     executor : "local" (`workers` processes) or "ray" (Ray tasks on the cluster at `address`, or
     on a Ray instance with `workers` CPUs started here): datagen/executors.py. The shards do not
     depend on it.
+    repair_platform : let a repair whose rebuilt shards differ because this machine is another
+    platform than the one that built them rewrite those objects' shards here
+    (`datagen build --repair-on-this-platform`).
     """
     validate(config)  # before anything in `out` is touched
     check_executor(executor, address, workers)
@@ -291,7 +389,8 @@ def build_dataset(meshes_dir: str | Path, out: str | Path, config: BuildConfig,
     workers = workers or os.cpu_count() or 1
     runner = open_executor(executor, config, out, workers, address)  # before the bars: Ray logs
     try:
-        return _build_objects(out, manifest, meshes, config, runner, progress, run)
+        return _build_objects(out, manifest, meshes, config, runner, progress, run,
+                              repair_platform)
     finally:
         runner.close()
 
@@ -323,6 +422,9 @@ class ShardCursor:
             start_row: int = 0) -> None:
         """Take the object at `index` (the next in mesh order): its summary, and its rows from
         `start_row` on (the earlier ones are in shards already)."""
+        if summary.platform_record is not None:  # where the rows were computed
+            self.manifest.platforms.setdefault(summary.platform, summary.platform_record)
+            summary.platform_record = None
         self.summaries.append(summary)
         self.consumed = index + 1
         if rows is not None and len(rows["label"]) > start_row:
@@ -362,12 +464,13 @@ class ShardCursor:
 
 
 def _build_objects(out: Path, manifest: Manifest, meshes: list[Path], config: BuildConfig,
-                   runner: Executor, progress: bool, run: BuildRun) -> dict:
+                   runner: Executor, progress: bool, run: BuildRun,
+                   repair_platform: bool = False) -> dict:
     """Repair damaged shards, then run the objects after the manifest's cursor through `runner`
     and append their rows to the shards in mesh order; returns the finished manifest."""
     from tqdm import tqdm
 
-    _repair_shards(out, manifest, meshes, config, runner, progress, run)
+    _repair_shards(out, manifest, meshes, config, runner, progress, run, repair_platform)
 
     first, skip_rows = manifest.cursor
     ids = [object_id_for(p, config.ingest) for p in meshes]

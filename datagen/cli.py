@@ -41,6 +41,10 @@ def _parser() -> argparse.ArgumentParser:
     build.add_argument("--address", default=None, metavar="HOST:PORT",
                        help="with --executor ray: the Ray cluster to run on (default: start a "
                             "Ray instance on this machine)")
+    build.add_argument("--repair-on-this-platform", action="store_true",
+                       help="where damaged shards rebuild with other bytes because this machine "
+                            "is another platform than the one that built them (the manifest's "
+                            "`platforms`), rewrite their objects' shards with rows computed here")
     build.add_argument("--quiet", action="store_true", help="no progress bar or summary table")
 
     merge = sub.add_parser("merge", help="join the parts of a split build (--part) as one dataset")
@@ -150,7 +154,8 @@ def _build(args) -> int:
     try:
         manifest = build_dataset(args.meshes, args.out, config, workers=args.workers,
                                  progress=not args.quiet, part=part,
-                                 executor=args.executor, address=args.address, run=run)
+                                 executor=args.executor, address=args.address, run=run,
+                                 repair_platform=args.repair_on_this_platform)
     except KeyboardInterrupt:
         print(f"\ninterrupted: the shards written so far are kept in {args.out}; run the same "
               "command again to resume.", file=sys.stderr)
@@ -174,6 +179,11 @@ def _resume_note(out: str, manifest: dict, run) -> str | None:
     """What a resumed build did besides building objects, or None."""
     checked = (f"its {len(manifest['shards'])} shards match the manifest (size and sha256 "
                f"checked in {run.check_seconds:.1f} s)")
+    if run.shards_rewritten_here:
+        count = len(run.shards_rewritten_here)
+        return (f"rewrote {count} shard{'s' if count > 1 else ''} "
+                f"({', '.join(run.shards_rewritten_here)}) with rows computed on this platform; "
+                "the manifest keeps their old sha256 in each shard's history")
     if run.shards_repaired:
         count = len(run.shards_repaired)
         return (f"rebuilt {count} damaged or missing shard{'s' if count > 1 else ''} "

@@ -63,9 +63,15 @@ class ObjectSummary:
     stage_seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
     platform: str | None = None  # key into the manifest's `platforms`: where its rows were made
     node: str | None = None  # host name of the machine that computed it
+    # the full record behind `platform`, carried from the worker to the driver (staging files,
+    # Ray results); the driver moves it into the manifest's `platforms`
+    platform_record: dict | None = None
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        record = asdict(self)
+        if self.platform_record is None:
+            del record["platform_record"]
+        return record
 
     @classmethod
     def from_dict(cls, record: dict) -> ObjectSummary:

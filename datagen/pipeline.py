@@ -17,6 +17,7 @@ from typing import Iterator
 import numpy as np
 
 from .config import BuildConfig
+from .machine import node_name, platform_key, platform_record
 from .manifest import ObjectSummary
 from .schema import FIELDS
 from .seeding import derive_id, stage_rng
@@ -61,12 +62,13 @@ def object_datapoints(path: str | Path,
 
     Returns (summary, rows: every schema field or None). A mesh that is rejected or yields no
     datapoints gives a summary with status "skipped" and its reason; either way the summary
-    holds the seconds spent, per stage in `stage_seconds`.
+    holds the seconds spent, per stage in `stage_seconds`, and the platform that computed it.
     """
     from .ingest import MeshRejected
 
     path = Path(path)
-    summary = ObjectSummary(name=path.stem, file=str(path))
+    summary = ObjectSummary(name=path.stem, file=str(path), platform=platform_key(),
+                            node=node_name(), platform_record=platform_record())
     start = time.perf_counter()
     try:
         rows = _object_rows(path, config, summary)

@@ -70,6 +70,9 @@ def test_ray_build_has_the_local_shards(cluster, meshes, tmp_path):
     untimed = lambda objects: [{k: v for k, v in o.items() if "seconds" not in k}  # noqa: E731
                                for o in objects]
     assert untimed(ray_objects) == untimed(local_objects)  # names, files, ids, counts, reasons
+    # Each object names the platform and node that computed it (here: one machine).
+    platforms = read_manifest(out)["platforms"]
+    assert all(o["platform"] in platforms and o["node"] for o in ray_objects)
     assert not (out / ".staging").exists()
 
 

@@ -104,6 +104,82 @@ def test_clean_dataset_verifies(reference, capsys):
             in capsys.readouterr().out)
 
 
+def test_manifest_records_the_platform_and_verify_prints_it(reference, capsys):
+    from datagen.machine import platform_key, platform_record
+
+    manifest = read_manifest(reference)
+    here = platform_key()
+    assert manifest["platforms"] == {here: json.loads(json.dumps(platform_record()))}
+    assert {o["platform"] for o in manifest["objects"]} == {here}
+    assert all(o["node"] for o in manifest["objects"])
+    assert "platform_record" not in manifest["objects"][0]  # moved into `platforms`
+    assert main(["verify", str(reference), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert f"built on platform {here}: {platform_record()['cpu']}" in out
+    assert f"{len(manifest['objects'])} objects on" in out
+
+
+ELSEWHERE = "0123456789ab"
+
+
+def _as_if_built_elsewhere(folder: Path) -> str:
+    """Record every object as computed on another platform and shard 1 as holding other bytes
+    than this machine computes (a sha256 nobody has); returns shard 1's true sha256."""
+    record = json.loads((folder / "manifest.json").read_text())
+    record["platforms"][ELSEWHERE] = {"cpu": "Another CPU", "simd": "x86-64-v3", "python": "3.11",
+                                      "versions": {"numpy": "2.0.0"}}
+    for o in record["objects"]:
+        o["platform"] = ELSEWHERE
+    entry = record["shards"][1]
+    true_sha, entry["sha256"] = entry["sha256"], "0" * 64
+    (folder / "manifest.json").write_text(json.dumps(record))
+    return true_sha
+
+
+def test_repair_on_another_platform_says_so_then_rewrites_behind_a_flag(meshes, reference, copy,
+                                                                        capsys):
+    from datagen.machine import platform_key
+
+    true_sha = _as_if_built_elsewhere(copy)
+    before = (copy / SHARD_1).read_bytes()
+    with pytest.raises(datagen.build.BuildError, match="--repair-on-this-platform") as refused:
+        build_dataset(meshes, copy, from_dict(SMALL), workers=1, progress=False)
+    assert f"computed on another platform ({ELSEWHERE} (Another CPU" in str(refused.value)
+    assert (copy / SHARD_1).read_bytes() == before  # nothing already written is lost
+    assert not list((copy / "shards").glob("*.rebuilt"))
+
+    config = copy.parent / "small.yaml"
+    config.write_text(json.dumps(SMALL))  # JSON is YAML
+    assert main(["build", "--meshes", str(meshes), "--out", str(copy), "--config", str(config),
+                 "--workers", "1", "--repair-on-this-platform"]) == 0
+    assert "with rows computed on this platform" in capsys.readouterr().out
+    manifest, original = read_manifest(copy), read_manifest(reference)
+    shard = manifest["shards"][1]
+    assert shard["sha256"] == true_sha == _sha256(copy / SHARD_1)
+    assert shard["history"] == [{"sha256": "0" * 64, "bytes": shard["bytes"],
+                                 "platform": ELSEWHERE}]
+    # The other shards holding those objects were rewritten with the same bytes: no history.
+    assert [e["sha256"] for e in manifest["shards"]] == [e["sha256"] for e in original["shards"]]
+    assert sum("history" in e for e in manifest["shards"]) == 1
+    rebuilt = objects_in_shard(manifest, 1)
+    assert {o["file"]: o["platform"] for o in manifest["objects"] if o["datapoints"]} == {
+        o["file"]: platform_key() if o["file"] in rebuilt else ELSEWHERE
+        for o in manifest["objects"] if o["datapoints"]}
+    assert set(manifest["platforms"]) == {ELSEWHERE, platform_key()}
+    assert manifest["totals"] == original["totals"]
+    assert verify_dataset(copy).ok
+
+
+def test_repair_with_other_bytes_on_the_same_platform_is_refused(meshes, copy):
+    record = json.loads((copy / "manifest.json").read_text())
+    record["shards"][1]["sha256"] = "0" * 64
+    (copy / "manifest.json").write_text(json.dumps(record))
+    with pytest.raises(datagen.build.BuildError, match="on the platform that built it"):
+        build_dataset(meshes, copy, from_dict(SMALL), workers=1, progress=False,
+                      repair_platform=True)
+    assert not list((copy / "shards").glob("*.rebuilt"))
+
+
 def test_manifest_records_mesh_files_relative_to_the_meshes_folder(reference):
     manifest = read_manifest(reference)
     assert manifest["meshes"] == ["bread.stl", "broken.obj", "duck.obj", "jenga.obj"]
