@@ -149,11 +149,13 @@ def test_manifest_json_round_trip_keeps_keys_order_and_values(tmp_path):
     on_disk = json.loads((tmp_path / "manifest.json").read_text())
     assert list(on_disk) == ["schema_version", "graspforge_version", "versions", "config",
                              "config_hash", "seed", "label_threshold", "out_size", "meshes",
-                             "complete", "cursor", "objects", "shards", "totals", "part"]
+                             "complete", "cursor", "objects", "shards", "totals",
+                             "platforms", "part"]
     assert on_disk["cursor"] == {"object": 2, "row": 0} and on_disk["part"] == [1, 4]
     assert list(on_disk["objects"][0]) == ["name", "file", "object_id", "status", "reason",
                                            "poses", "grasps", "datapoints", "positives",
-                                           "positive_rate", "seconds", "stage_seconds"]
+                                           "positive_rate", "seconds", "stage_seconds",
+                                           "platform", "node"]
     assert [o["object_id"] for o in on_disk["objects"]] == [None, 2**62 + 3]
     assert on_disk["shards"] == [{"file": "shards/shard-00000.h5", "rows": 30, "sha256": "f" * 64}]
     assert Manifest.read(tmp_path) == manifest
@@ -169,3 +171,8 @@ def test_a_manifest_missing_keys_is_refused_naming_the_file(tmp_path):
     with pytest.raises(DatasetError, match=r"manifest.json: not a whole graspforge manifest "
                                            r"\(missing keys \['cursor'\]"):
         Manifest.read(tmp_path)
+    # A manifest written before platforms were recorded reads as one without them.
+    record = _manifest().to_dict()
+    del record["platforms"]
+    (tmp_path / "manifest.json").write_text(json.dumps(record))
+    assert Manifest.read(tmp_path).platforms == {}
