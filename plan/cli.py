@@ -9,8 +9,8 @@ import sys
 from pathlib import Path
 
 from datagen.config import ConfigError
-from plan.config import POLICIES
 from plan.images import InputError
+from plan.policy import POLICIES
 from datagen.shards import DatasetError
 
 
@@ -24,7 +24,7 @@ def _parser() -> argparse.ArgumentParser:
     for name in ("fx", "fy", "cx", "cy"):
         g.add_argument(f"--{name}", type=float, help="intrinsics in pixels instead of --intr")
     g.add_argument("--segmask", help="binary PNG or .npy: sample grasps only on nonzero pixels")
-    g.add_argument("--policy", choices=POLICIES, help="default: cem (Dex-Net 2.0)")
+    g.add_argument("--policy", choices=tuple(POLICIES), help="default: cem (Dex-Net 2.0)")
     g.add_argument("--config", help="YAML file of plan config keys (plan/config.py PlanConfig)")
     g.add_argument("--seed", type=int)
     g.add_argument("--out", help="PNG to draw the grasp on the depth image")
@@ -40,7 +40,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--meshes", required=True, help="folder of meshes the model never saw")
     e.add_argument("--trials", type=int, required=True, help="trials (object t mod n each)")
     e.add_argument("--policy", default="cem,rank,random,oracle",
-                   help="comma list of cem, rank, rankN (N candidates), random, oracle")
+                   help=f"comma list of {', '.join(POLICIES)}, rankN (rank of N candidates), "
+                   "oracle")
     e.add_argument("--out", required=True, help="folder for eval.json, trials.jsonl, grid.png")
     e.add_argument("--config", help="YAML file of plan eval keys (plan/config.py EvalConfig)")
     e.add_argument("--seed", type=int)
@@ -79,7 +80,7 @@ def _grasp(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(plan.to_dict(), indent=2))
     else:
-        q = "n/a (random)" if plan.quality is None else f"{plan.quality:.3f}"
+        q = f"n/a ({plan.policy})" if plan.quality is None else f"{plan.quality:.3f}"
         print(f"policy {plan.policy}: centre (row {plan.center[0]:.1f}, col {plan.center[1]:.1f}) px, "
               f"angle {np.degrees(plan.angle):.1f} deg, depth {plan.depth:.4f} m, "
               f"width {plan.width_px:.1f} px ({plan.width_m:.3f} m)")

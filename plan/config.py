@@ -14,8 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from datagen.config import ConfigError, load_yaml_config
-
-POLICIES = ("cem", "rank", "random")  # `plan grasp`; `plan eval` adds oracle and rankN
+from plan.policy import POLICIES
 
 
 @dataclass
@@ -49,7 +48,7 @@ class CEMConfig:
 @dataclass
 class PlanConfig:
     seed: int = 0  # planning draws (sampler, mixture); Dex-Net's policy is deterministic too
-    policy: str = "cem"  # cem | rank | random
+    policy: str = "cem"  # a name in plan/policy.py POLICIES: cem | rank | random
     rank_samples: int = 250  # candidates scored by `rank`
     batch_size: int = 256  # crops per network forward pass
     inpaint_rescale: float = 0.5  # holes are inpainted on the image shrunk by this factor

@@ -33,24 +33,35 @@ from datagen.render import render_depth, sample_cameras
 from plan.config import EvalConfig
 from plan.grasps import ImageGrasps, camera_grasps, sample_image_grasps
 from plan.model import PlanningModel
-from plan.policy import NoGraspFound, plan_grasp
+from plan.policy import POLICIES, NoGraspFound, plan_grasp
 
 TRIALS_NAME = "trials.jsonl"
+ORACLE = "oracle"  # plan eval only: the candidate of best analytic robust quality
 
 
 class EvalError(ValueError):
     """The evaluation cannot run as asked; str says how to fix it."""
 
 
+def planner_policy(name: str) -> tuple[str, int | None] | None:
+    """(name in plan/policy.py POLICIES, antipodal candidates or None for the policy's own
+    number) that the `plan eval --policy` entry `name` plans with: a POLICIES name, or rankN
+    (rank with N candidates); None for any other name (oracle included)."""
+    if name in POLICIES:
+        return name, None
+    if name.startswith("rank") and name[4:].isdigit() and int(name[4:]) > 0:
+        return "rank", int(name[4:])
+    return None
+
+
 def parse_policies(text: str) -> list[str]:
-    """Policy names from "cem,rank,random,oracle"; rankN is rank with N candidates."""
+    """Policy names from "cem,rank,random,oracle": POLICIES names, rankN (rank with N
+    candidates) and oracle."""
     names = [p.strip() for p in text.split(",") if p.strip()]
     for name in names:
-        ok = name in ("cem", "rank", "random", "oracle") or (
-            name.startswith("rank") and name[4:].isdigit() and int(name[4:]) > 0)
-        if not ok:
-            raise EvalError(f"--policy {name}: unknown; use cem, rank, rankN (e.g. rank50), "
-                            "random or oracle, separated by commas.")
+        if name != ORACLE and planner_policy(name) is None:
+            raise EvalError(f"--policy {name}: unknown; use {', '.join(POLICIES)}, rankN (e.g. "
+                            f"rank50) or {ORACLE}, separated by commas.")
     if not names or len(set(names)) != len(names):
         raise EvalError(f"--policy {text}: give each policy once, e.g. cem,rank,random,oracle.")
     return names
@@ -185,15 +196,14 @@ def run_trial(trial: int, policies: list[str], objects: list[HeldOutObject],
                   "pose_index": scene.pose_index}
         start = time.perf_counter()
         try:
-            if name == "oracle":
+            if name == ORACLE:
                 chosen, predicted, evaluations = _oracle(scene, obj, model, config, plan_rng)
                 network_evaluations = 0
             else:
-                base = "rank" if name.startswith("rank") else name
-                count = int(name[4:]) if name.startswith("rank") and name != "rank" else None
+                policy, count = planner_policy(name)
                 plan = plan_grasp(scene.depth, scene.intr,
                                   model.scorer(scene.depth, scene.intr, config.plan.batch_size),
-                                  config.plan, model.max_width, plan_rng, policy=base,
+                                  config.plan, model.max_width, plan_rng, policy=policy,
                                   num_candidates=count)
                 chosen, predicted = plan.grasps(), plan.quality
                 evaluations = network_evaluations = plan.evaluations

@@ -10,10 +10,12 @@ camera frame is OpenCV's (x right, y down, z forward).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from plan.config import SamplerConfig
+if TYPE_CHECKING:  # annotations only: plan/config.py reads plan/policy.py, which imports this
+    from plan.config import SamplerConfig
 
 
 @dataclass

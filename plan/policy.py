@@ -1,22 +1,27 @@
 """Grasping policies on one depth image: rank, cross-entropy method (Dex-Net 2.0), random.
 
-A policy takes antipodal candidates from `sample_image_grasps` and a `score` function (image
-grasps -> (n,) predicted probability of a robust grasp; a GQ-CNN, or an analytic oracle in
-evaluation) and returns the index or grasp it chooses. `plan_grasp` runs the whole thing on an
-image and reports the chosen grasp with its 3-D pose, time and number of scored grasps.
+A policy takes the antipodal candidates `sample_image_grasps` found on an image (`Candidates`), a
+`score` function (image grasps -> (n,) predicted probability of a robust grasp; a GQ-CNN, or an
+analytic oracle in evaluation), the plan config and a Generator, and returns a `Choice`: the
+grasp it picks, its score and the number of grasps it scored. `POLICIES` names every policy;
+`plan grasp --policy`, `plan eval --policy` and the config's `policy` key read it, so a new
+policy is one function and one line there. `plan_grasp` runs the whole thing on an image and
+reports the chosen grasp with its 3-D pose, time and number of scored grasps.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable, NamedTuple
 
 import numpy as np
 from scipy.special import logsumexp
 
-from plan.config import CEMConfig, PlanConfig
 from plan.grasps import ImageGrasps, camera_grasps, grasp_poses, sample_image_grasps, width_px
+
+if TYPE_CHECKING:  # annotations only: plan/config.py reads POLICIES from here
+    from plan.config import CEMConfig, PlanConfig
 
 Score = Callable[[ImageGrasps], np.ndarray]
 
@@ -28,7 +33,8 @@ class NoGraspFound(RuntimeError):
 @dataclass
 class PlannedGrasp:
     """The chosen grasp. center (row, col) pixels, angle radians, depth metres, width_px and
-    width_m the gripper opening, quality the score of the chosen grasp (None for `random`),
+    width_m the gripper opening, quality the score of the chosen grasp (None for a policy that
+    scores nothing, as `random`),
     pose (4, 4) gripper pose in the camera frame (x jaw axis, z approach), seconds of planning,
     evaluations the number of grasps scored, candidates the antipodal samples drawn."""
 
@@ -155,36 +161,91 @@ def cross_entropy(candidates: ImageGrasps, score: Score, intr: np.ndarray, max_w
     return grasps.subset([best]), float(q[best]), evaluations
 
 
+# ---- the policies: each picks one grasp of the candidates; POLICIES names them
+
+@dataclass(frozen=True)
+class Candidates:
+    """What a policy chooses from: the antipodal candidates on one depth image, with the
+    image's intrinsics (4,), its (H, W) and the gripper opening in metres."""
+
+    grasps: ImageGrasps
+    intr: np.ndarray
+    shape: tuple[int, int]
+    max_width: float
+
+
+class Choice(NamedTuple):
+    """A policy's pick: one grasp (ImageGrasps of 1), its score (None if it scored none) and
+    the number of grasps it scored."""
+
+    grasp: ImageGrasps
+    quality: float | None
+    evaluations: int
+
+
+def random_policy(candidates: Candidates, score: Score, config: PlanConfig,
+                  rng: np.random.Generator) -> Choice:
+    """A candidate drawn at random, unscored: the baseline."""
+    return Choice(candidates.grasps.subset([rng.integers(len(candidates.grasps))]), None, 0)
+
+
+def rank_policy(candidates: Candidates, score: Score, config: PlanConfig,
+                rng: np.random.Generator) -> Choice:
+    """The candidate of best score."""
+    q = score(candidates.grasps)
+    best = int(np.argmax(q))
+    return Choice(candidates.grasps.subset([best]), float(q[best]), len(candidates.grasps))
+
+
+def cem_policy(candidates: Candidates, score: Score, config: PlanConfig,
+               rng: np.random.Generator) -> Choice:
+    """Dex-Net 2.0's cross-entropy method seeded with the candidates (`cross_entropy`)."""
+    return Choice(*cross_entropy(candidates.grasps, score, candidates.intr, candidates.max_width,
+                                 candidates.shape, config.cem, rng))
+
+
+def rank_samples(config: PlanConfig) -> int:
+    return config.rank_samples
+
+
+@dataclass(frozen=True)
+class Policy:
+    """choose(candidates, score, config, rng) -> Choice; samples(config): the antipodal
+    candidates drawn for it when `plan_grasp` is not given a number."""
+
+    choose: Callable[[Candidates, Score, PlanConfig, np.random.Generator], Choice]
+    samples: Callable[[PlanConfig], int] = rank_samples
+
+
+POLICIES: dict[str, Policy] = {
+    "cem": Policy(cem_policy, samples=lambda config: config.cem.num_seed_samples),
+    "rank": Policy(rank_policy),
+    "random": Policy(random_policy),
+}
+
+
 def plan_grasp(depth: np.ndarray, intr: np.ndarray, score: Score, config: PlanConfig,
                max_width: float, rng: np.random.Generator, segmask: np.ndarray | None = None,
                policy: str | None = None, num_candidates: int | None = None) -> PlannedGrasp:
     """Plan one grasp on a hole-free depth image (H, W) metres with intrinsics (4,).
 
-    policy : "cem" | "rank" | "random" (default config.policy); num_candidates: antipodal samples
-    for rank and random (default config.rank_samples) and cem's seed set (cem.num_seed_samples).
+    policy : a name in POLICIES (default config.policy); num_candidates: antipodal samples drawn
+    (default the policy's `samples`: config.rank_samples, cem's seed set cem.num_seed_samples).
     Raises NoGraspFound when the sampler finds no candidate.
     """
     policy = policy or config.policy
+    if policy not in POLICIES:
+        raise ValueError(f"policy {policy!r}: choose one of {', '.join(POLICIES)}.")
     start = time.perf_counter()
     if num_candidates is None:
-        num_candidates = config.cem.num_seed_samples if policy == "cem" else config.rank_samples
+        num_candidates = POLICIES[policy].samples(config)
     candidates, _ = sample_image_grasps(depth, intr, num_candidates, config.sampler, max_width,
                                         rng, segmask)
     if len(candidates) == 0:
         raise NoGraspFound("no antipodal pair on the image's depth edges; check the depth units "
                            "(metres), the segmentation mask, or lower sampler.depth_grad_thresh.")
-    quality: float | None
-    if policy == "random":
-        chosen, quality, evaluations = candidates.subset([rng.integers(len(candidates))]), None, 0
-    elif policy == "rank":
-        q = score(candidates)
-        best = int(np.argmax(q))
-        chosen, quality, evaluations = candidates.subset([best]), float(q[best]), len(candidates)
-    elif policy == "cem":
-        chosen, quality, evaluations = cross_entropy(candidates, score, intr, max_width,
-                                                     depth.shape, config.cem, rng)
-    else:
-        raise ValueError(f"policy {policy!r}: choose cem, rank or random.")
+    chosen, quality, evaluations = POLICIES[policy].choose(
+        Candidates(candidates, intr, depth.shape, max_width), score, config, rng)
     centers, axes = camera_grasps(chosen, intr)
     return PlannedGrasp(
         policy=policy, center=(float(chosen.centers[0, 0]), float(chosen.centers[0, 1])),

@@ -160,3 +160,32 @@ def test_policy_names_and_wilson():
     low, high = wilson_interval(8, 10)  # textbook value: 0.490 to 0.943
     assert np.allclose([low, high], [0.4902, 0.9433], atol=1e-3)
     assert wilson_interval(0, 10)[0] == 0.0
+
+
+def test_a_policy_added_to_the_registry_is_planned_and_evaluated(run, scene, meshes, tmp_path,
+                                                                  capsys, monkeypatch):
+    """One function and one line in POLICIES: `plan grasp --policy` and `plan eval --policy`
+    take the new name with no other edit."""
+    from plan.policy import POLICIES, Choice, Policy
+
+    seen = []
+
+    def first_candidate(candidates, score, config, rng):
+        seen.append(candidates.grasps)
+        return Choice(candidates.grasps.subset([0]), None, 0)
+
+    monkeypatch.setitem(POLICIES, "first", Policy(first_candidate))
+    assert plan_main(["grasp", "--model", str(run), "--depth", str(scene / "depth.npy"),
+                      "--intr", str(scene / "camera.intr"), "--policy", "first", "--json"]) == 0
+    plan = json.loads(capsys.readouterr().out)
+    assert plan["policy"] == "first" and plan["quality"] is None and plan["evaluations"] == 0
+    assert plan["candidates"] == len(seen[0])
+    assert [plan["center_px"]["row"], plan["center_px"]["col"]] == seen[0].centers[0].tolist()
+    out = tmp_path / "eval"
+    assert plan_main(["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "1",
+                      "--policy", "first,random", "--out", str(out), "--quality-samples", "5",
+                      "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)["policies"]
+    assert report["first"]["trials"] == 1 and report["first"]["mean_network_evaluations"] == 0
+    record = json.loads((out / "trials.jsonl").read_text().splitlines()[0])
+    assert record["policy"] == "first" and record["center"] == seen[-1].centers[0].tolist()
