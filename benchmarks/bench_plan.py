@@ -47,8 +47,8 @@ def scenes(count: int):
     return out
 
 
-def untrained(arch: str, second_pool: bool = False) -> PlanningModel:
-    network = build_model(arch, 32, second_pool).eval().to(memory_format=torch.channels_last)
+def untrained(arch: str, **options) -> PlanningModel:
+    network = build_model(arch, 32, **options).eval().to(memory_format=torch.channels_last)
     norm = {"pixel_mean": 0.7, "pixel_std": 0.02, "z_mean": 0.7, "z_std": 0.02}
     return PlanningModel(run=Path("-"), network=network, norm=norm, arch=arch, crop_size=96,
                          out_size=32, build=BuildConfig(), data=Path("-"),
@@ -75,7 +75,7 @@ def main():
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     config = PlanConfig()
     views = scenes(args.scenes)
-    models = {"gqcnn2": untrained("gqcnn2"), "gqcnn2+pool": untrained("gqcnn2", True),
+    models = {"gqcnn2": untrained("gqcnn2"), "gqcnn2+pool": untrained("gqcnn2", gqcnn2_second_pool=True),
               "improved": untrained("improved")}
     if args.model:
         models[f"run {args.model}"] = load_planning_model(args.model)

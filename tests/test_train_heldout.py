@@ -228,7 +228,7 @@ def test_default_recipe_is_unchanged():
 def test_recipe_dexnet2_builds_gqcnns_sgd_and_schedule(tmp_path):
     config = load_config(None, {"recipe": "dexnet2", "arch": "gqcnn2", "data": "d", "out": "o"})
     assert config.batch_size == 64 and config.gqcnn2_second_pool and config.init == "he"
-    model = build_model("gqcnn2", 32, config.gqcnn2_second_pool)
+    model = build_model("gqcnn2", 32, gqcnn2_second_pool=config.gqcnn2_second_pool)
     optimizer, scheduler = make_optimizer(config, model, steps_per_epoch=100)
     assert type(optimizer) is torch.optim.SGD
     group = optimizer.param_groups[0]
@@ -250,7 +250,7 @@ def test_recipe_dexnet2_builds_gqcnns_sgd_and_schedule(tmp_path):
 
 def test_he_truncated_normal_init():
     torch.manual_seed(0)
-    model = he_truncated_normal_(build_model("gqcnn2", 32, True))
+    model = he_truncated_normal_(build_model("gqcnn2", 32, gqcnn2_second_pool=True))
     # a normal truncated at 2 std has std 0.8796 of the untruncated one
     factor = math.sqrt(1 - 4 * math.exp(-2) / math.sqrt(2 * math.pi) / math.erf(2 / math.sqrt(2)))
     for name, fan_in in (("fc3", 64 * 8 * 8), ("image_tower.2", 64 * 25), ("fc4", 1040)):

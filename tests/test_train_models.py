@@ -46,6 +46,37 @@ def test_gqcnn2_layers_as_the_paper():
     assert two_pool.fc3.in_features == 8 * 8 * 64 and model.fc3.in_features == 16 * 16 * 64
 
 
+def test_network_options_live_beside_the_networks_and_old_checkpoints_load(tmp_path):
+    """NETWORKS names each option by its TrainConfig key, with the constructor's default; a
+    checkpoint stores the option under that key, and one written before it existed loads with
+    the default it was trained with."""
+    import dataclasses
+    import inspect
+
+    from train.checkpoint import load_network, model_checkpoint, save_checkpoint
+    from train.config import TrainConfig
+    from train.models import NETWORKS, network_options
+
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    for network in NETWORKS.values():
+        arguments = inspect.signature(network.module).parameters
+        for key, argument in network.options.items():
+            assert defaults[key] == arguments[argument].default
+    config = dataclasses.replace(TrainConfig(), arch="gqcnn2", gqcnn2_second_pool=True)
+    assert network_options("gqcnn2", config.to_dict()) == {"gqcnn2_second_pool": True}
+    assert network_options("improved", config.to_dict()) == {}
+    with pytest.raises(ValueError, match="gqcnn2_second_pool: not an option of improved"):
+        build_model("improved", 32, gqcnn2_second_pool=True)
+    two_pool = build_model("gqcnn2", 16, gqcnn2_second_pool=True)
+    lean = model_checkpoint(two_pool, "gqcnn2", 16, {"gqcnn2_second_pool": True}, {}, {}, 1, {})
+    save_checkpoint(tmp_path / "lean.pt", lean)
+    network, checkpoint = load_network(tmp_path / "lean.pt")
+    assert checkpoint["gqcnn2_second_pool"] is True and network.fc3.in_features == 64 * 4 * 4
+    older = {"model": build_model("gqcnn2", 16).state_dict(), "arch": "gqcnn2", "out_size": 16}
+    save_checkpoint(tmp_path / "older.pt", older)  # no option keys: the one pool of that time
+    assert load_network(tmp_path / "older.pt")[0].fc3.in_features == 64 * 8 * 8
+
+
 def test_improved_structure():
     model = ImprovedGQCNN(32)
     convs = [m for m in model.modules() if isinstance(m, nn.Conv2d)]

@@ -3,7 +3,8 @@
 A checkpoint is one `torch.save`d dict, written through datagen/atomic.py, so a checkpoint that
 exists is whole even when the run is killed while saving. last.pt is the full training state
 for `--resume`: weights, optimizer and scheduler state, the step, the best validation so far,
-and what is needed to rebuild the network (arch, out_size, gqcnn2_second_pool, config). best.pt
+and what is needed to rebuild the network (arch, out_size, the network's options of
+train/models.py NETWORKS by their config keys, e.g. gqcnn2_second_pool; config). best.pt
 is lean (`model_checkpoint`): weights, the network's build keys, the normalisation and the
 config, without the optimizer (Adam's two moments per weight are twice the weights, so best.pt
 is about a third of last.pt). `load_network` rebuilds the network from either kind, and from
@@ -48,23 +49,24 @@ def load_checkpoint(path: Path) -> dict:
 LEAN_FORMAT = "graspforge-model-1"  # best.pt's "format"; full checkpoints have none
 
 
-def model_checkpoint(model: torch.nn.Module, arch: str, out_size: int, second_pool: bool,
+def model_checkpoint(model: torch.nn.Module, arch: str, out_size: int, options: dict,
                      norm: dict, config: dict, step: int, best: dict) -> dict:
-    """The lean checkpoint of `model`: what inference needs and nothing to resume with."""
+    """The lean checkpoint of `model`: what inference needs and nothing to resume with.
+    options : the network's options by key (train.models.network_options)."""
     return {"format": LEAN_FORMAT, "model": model.state_dict(), "arch": arch,
-            "out_size": out_size, "gqcnn2_second_pool": second_pool, "norm": dict(norm),
-            "config": config, "step": step, "best": best}
+            "out_size": out_size, **options, "norm": dict(norm), "config": config, "step": step,
+            "best": best}
 
 
 def load_network(path: Path, device: torch.device | None = None) -> tuple[torch.nn.Module, dict]:
     """(network in eval mode on `device`, channels_last; the checkpoint dict) from a lean or full
     checkpoint at `path`; DatasetError saying what to do if it is missing or damaged."""
-    from train.models import build_model
+    from train.models import build_model, network_options
 
     checkpoint = load_checkpoint(path)
     try:
-        network = build_model(checkpoint["arch"], checkpoint["out_size"],
-                              checkpoint.get("gqcnn2_second_pool", False))
+        arch = checkpoint["arch"]
+        network = build_model(arch, checkpoint["out_size"], **network_options(arch, checkpoint))
         network.load_state_dict(checkpoint["model"])
     except (KeyError, TypeError, ValueError, RuntimeError):
         raise DatasetError(f"{path}: not a graspforge network checkpoint (its weights or build "

@@ -14,11 +14,12 @@ from pathlib import Path
 from typing import Any
 
 from datagen.config import ConfigError, load_yaml_config, merge_config
+from train.models import NETWORKS
 from train.recipes import INITS, RECIPES
 from train.precision import PRECISIONS
 
 SPLITS = ("image", "view", "pose", "object", "datapoint")
-ARCHS = ("gqcnn2", "improved")
+ARCHS = tuple(NETWORKS)  # train/models.py
 AUGMENTATIONS = ("sym", "mult", "multz", "gp")  # normalize is always on
 OPTIMIZERS = ("adam", "sgd")
 DEVICES = ("auto", "cpu", "cuda")
@@ -39,6 +40,7 @@ class TrainConfig:
     train_fraction: float = 0.0  # older key: > 0 gives validation 1 - it - test_fraction (then 0)
     # model
     arch: str = "improved"  # gqcnn2 (Dex-Net 2.0) | improved (seed paper)
+    # network options (train/models.py NETWORKS: which network reads each)
     gqcnn2_second_pool: bool = False  # gqcnn2 only: the later config's pool after conv2_2
     # augmentation, applied to raw metres before normalisation
     aug: str = "all"  # none | all | comma list of sym,mult,multz,gp

@@ -49,7 +49,7 @@ from train.config import TrainConfig
 from train.data import Dataset, open_dataset
 from train.loader import BlockShuffleStream, make_loader
 from train.metrics import margins, probabilities, summarise
-from train.models import build_model
+from train.models import build_model, network_options
 from train.normalisation import (compute_normalisation, load_normalisation, network_inputs,
                                  save_normalisation)
 from train.recipes import initialise
@@ -267,15 +267,20 @@ def _checkpoint_state(run: Run) -> dict:
     return {"model": run.model.state_dict(), "optimizer": run.optimizer.state_dict(),
             "scheduler": run.scheduler.state_dict(), "world": run.world, "step": run.step,
             "best": run.best, "log_sums": run.log_sums.cpu(), "arch": run.config.arch,
-            "out_size": run.dataset.out_size, "gqcnn2_second_pool": run.config.gqcnn2_second_pool,
+            "out_size": run.dataset.out_size, **_network_options(run.config),
             "config": run.config.to_dict()}
 
 
 def _model_state(run: Run) -> dict:
     """best.pt: what inference needs, without optimizer state (train/checkpoint.py)."""
     return model_checkpoint(run.model, run.config.arch, run.dataset.out_size,
-                            run.config.gqcnn2_second_pool, run.norm, run.config.to_dict(),
+                            _network_options(run.config), run.norm, run.config.to_dict(),
                             run.step, run.best)
+
+
+def _network_options(config: TrainConfig) -> dict[str, Any]:
+    """The options of config.arch's network (train/models.py NETWORKS), by config key."""
+    return network_options(config.arch, config.to_dict())
 
 
 def _mean_over_ranks(run: Run) -> torch.Tensor:
@@ -393,7 +398,7 @@ def init_model(config: TrainConfig, out_size: int, positive_rate: float,
     """The network of `config.arch`, seeded by config.seed, its output bias at the training
     prior's log-odds (see the module docstring), on `device` in channels_last."""
     torch.manual_seed(config.seed)
-    model = build_model(config.arch, out_size, config.gqcnn2_second_pool)
+    model = build_model(config.arch, out_size, **_network_options(config))
     initialise(model, config.init)  # train/recipes.py: torch's, or gqcnn's He truncated normal
     with torch.no_grad():
         model.head.bias.copy_(torch.tensor([0.0, math.log(positive_rate / (1 - positive_rate))]))

@@ -2,11 +2,15 @@
 
 Both take a normalised depth crop (B, 1, S, S) and a normalised grasp depth z (B, 1) and return
 2 logits (B, 2) (index 1: robust grasp). Any square size S (32, 64, 96, ...) is set at
-construction; the fully connected layer after the image tower scales with it.
+construction; the fully connected layer after the image tower scales with it. `NETWORKS` names
+every network and its options (as `gqcnn2_second_pool`), read by `build_model`.
 docs/architecture.md has the layer tables and `describe()`'s parameter and FLOP counts.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
 
 import torch
 from torch import nn
@@ -103,15 +107,44 @@ class ImprovedGQCNN(nn.Module):
         return self.head(torch.relu(self.fc4(x.flatten(1))))
 
 
-def build_model(arch: str, size: int, gqcnn2_second_pool: bool = False) -> nn.Module:
-    """The network `arch` ("gqcnn2" | "improved") for size x size crops."""
+@dataclass(frozen=True)
+class Network:
+    """A network: its module class, built as `module(size, **arguments)`, and its options, each a
+    TrainConfig key (train/config.py holds the default) mapped to the constructor argument it
+    sets. config.json, last.pt and best.pt store an option under its key."""
+
+    module: type[nn.Module]
+    options: dict[str, str]
+
+
+# Every network `--arch` names, with its options. A new option is a constructor argument here
+# and a TrainConfig key; fit, its checkpoints and load_network read it through this table.
+NETWORKS: dict[str, Network] = {
+    "gqcnn2": Network(GQCNN2, {"gqcnn2_second_pool": "second_pool"}),
+    "improved": Network(ImprovedGQCNN, {}),
+}
+
+
+def network_options(arch: str, values: Mapping[str, Any]) -> dict[str, Any]:
+    """The options of network `arch` in `values` (a TrainConfig's dict, or a checkpoint), by key.
+    An option `values` lacks (a checkpoint written before the option existed) is left out, so
+    the network's own default, the one such a checkpoint was trained with, applies."""
+    return {key: values[key] for key in NETWORKS[arch].options if key in values}
+
+
+def build_model(arch: str, size: int, **options: Any) -> nn.Module:
+    """The network `arch` (a key of NETWORKS: "gqcnn2" | "improved") for size x size crops,
+    with `options` (its keys in NETWORKS, e.g. gqcnn2_second_pool=True)."""
     if size < 4:
         raise ValueError(f"crop size {size}: the networks need at least 4x4 pixels.")
-    if arch == "gqcnn2":
-        return GQCNN2(size, second_pool=gqcnn2_second_pool)
-    if arch == "improved":
-        return ImprovedGQCNN(size)
-    raise ValueError(f"unknown arch {arch!r}; choose gqcnn2 or improved.")
+    if arch not in NETWORKS:
+        raise ValueError(f"unknown arch {arch!r}; choose {' or '.join(NETWORKS)}.")
+    network = NETWORKS[arch]
+    unknown = sorted(set(options) - set(network.options))
+    if unknown:
+        raise ValueError(f"{', '.join(unknown)}: not an option of {arch} (its options: "
+                         f"{', '.join(network.options) or 'none'}).")
+    return network.module(size, **{network.options[key]: value for key, value in options.items()})
 
 
 def describe(model: nn.Module, size: int) -> dict:
