@@ -115,10 +115,11 @@ def _overrides(args) -> dict:
 
 def _check_positive(name: str, value: int | None) -> None:
     """For flags that are not config values (config values are checked by config.validate)."""
-    from .config import ConfigError
+    from .config import integer_at_least, refused
 
-    if value is not None and value < 1:
-        raise ConfigError(f"{name} {value}: give a positive number.")
+    test, valid = integer_at_least(1)
+    if value is not None and not test(value):
+        raise refused([(name, value)], f"give {valid}")
 
 
 def _parse_part(text: str | None) -> tuple[int, int] | None:

@@ -86,7 +86,7 @@ def load_gripper_meshes(gripper: GripperConfig) -> list:
         return []
     import trimesh
 
-    from datagen.config import ConfigError
+    from datagen.config import refused
 
     parts = []
     for name in ("fingers", "palm"):
@@ -94,10 +94,11 @@ def load_gripper_meshes(gripper: GripperConfig) -> list:
         try:
             mesh = trimesh.load(path, force="mesh")
         except Exception as exc:  # trimesh raises many types for unreadable files
-            raise ConfigError(f"gripper.mesh.{name} {path}: trimesh cannot read it "
-                              f"({type(exc).__name__}); give an OBJ, STL or PLY file.") from None
+            raise refused([(f"gripper.mesh.{name}", path)], f"trimesh cannot read it "
+                          f"({type(exc).__name__}); give an OBJ, STL or PLY file") from None
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-            raise ConfigError(f"gripper.mesh.{name} {path}: holds no triangles; give a mesh file.")
+            raise refused([(f"gripper.mesh.{name}", path)],
+                          "holds no triangles; give a mesh file")
         parts.append(mesh)
     return parts
 

@@ -13,7 +13,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar, Iterable, Mapping, Sequence
 
 
 @dataclass
@@ -192,50 +192,130 @@ class ConfigError(ValueError):
     """A config file or override a user wrote is wrong; the message says how."""
 
 
-def merge_config(instance: Any, values: dict[str, Any], where: str) -> Any:
-    """A copy of the config dataclass `instance` with `values` (nested dict) applied."""
+# ---- one grammar for every refused config value, of datagen, train and plan alike:
+#   <key> (<flag>) is <value>: give <a valid value>.
+#   <key> (<flag>) is <value> and <key> is <value>: [<why>; ]<what to give>.
+# The flag is named only where a flag sets the key. A package states its checks as a table of
+# rules (`RULES` below, train/config.py, plan/config.py) applied by `check_rules`; a check of
+# several keys together raises `refused` itself.
+
+# A rule: (test of the value, what a valid value is; a callable for a list that may grow).
+Rule = tuple[Callable[[Any], bool], "str | Callable[[], str]"]
+
+
+def named(key: str, flags: Mapping[str, str]) -> str:
+    """`key`, with the flag that sets it in brackets where there is one."""
+    return f"{key} ({flags[key]})" if key in flags else key
+
+
+def refused(values: Sequence[tuple[str, Any]], fix: str,
+            flags: Mapping[str, str] | None = None) -> ConfigError:
+    """The ConfigError for the (key, value) pairs `values`, in the grammar above; `fix` says
+    what to give (after the reason, if any), without the final full stop."""
+    said = " and ".join(f"{named(key, flags or {})} is {value!r}" for key, value in values)
+    return ConfigError(f"{said}: {fix}.")
+
+
+def lookup(config: Any, key: str) -> Any:
+    """The value of the dotted `key` ("quality.max_samples") in a nested config dataclass."""
+    value = config
+    for part in key.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def check_rules(config: Any, rules: Mapping[str, Rule], flags: Mapping[str, str] | None = None,
+                ordered: Sequence[tuple[str, str, bool]] = ()) -> None:
+    """Raise the `refused` error of the first key whose value fails its rule, then of the first
+    (smaller key, larger key, strictly) pair of `ordered` out of order."""
+    for key, (test, valid) in rules.items():
+        value = lookup(config, key)
+        if not test(value):
+            raise refused([(key, value)], f"give {valid() if callable(valid) else valid}", flags)
+    for low, high, strict in ordered:
+        a, b = lookup(config, low), lookup(config, high)
+        if a > b or (strict and a == b):
+            raise refused([(low, a), (high, b)],
+                          f"give {low} {'below' if strict else 'at most'} {high}", flags)
+
+
+def integer_at_least(low: int) -> Rule:
+    return (lambda v: v >= low, f"an integer of at least {low}")
+
+
+def at_least(low: float) -> Rule:
+    return (lambda v: v >= low, f"a number of at least {low:g}")
+
+
+def above(low: float) -> Rule:
+    return (lambda v: v > low, f"a number above {low:g}")
+
+
+def between(low: float, high: float) -> Rule:
+    return (lambda v: low <= v <= high, f"a number in [{low:g}, {high:g}]")
+
+
+def one_of(names: Iterable[str]) -> Rule:
+    """A value among `names`, read when checked (a registry that grows is seen whole)."""
+    return (lambda v: v in names, lambda: "one of " + ", ".join(names))
+
+
+POSITIVE: Rule = (lambda v: v > 0 and math.isfinite(v), "a finite number above 0")
+NON_NEGATIVE: Rule = (lambda v: v >= 0 and math.isfinite(v), "a finite number of at least 0")
+# merge_config's word for each value type a config key holds
+TYPE_NAMES = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+
+
+def merge_config(instance: Any, values: dict[str, Any], where: str = "",
+                 flags: Mapping[str, str] | None = None) -> Any:
+    """A copy of the config dataclass `instance` with `values` (nested dict) applied.
+
+    where : the dotted key of `instance` in the whole config ("" at the top); flags : key ->
+    the flag that sets it, named in errors. A value of the wrong type or an unknown key raises
+    ConfigError in the grammar of `refused`."""
     if not isinstance(values, dict):
-        raise ConfigError(f"{where}: expected a mapping, got {type(values).__name__}.")
+        raise refused([(where or "config", values)],
+                      f"give a mapping of {where or 'config'} keys to values", flags)
     known = {f.name: f for f in dataclasses.fields(instance)}
+    prefix = f"{where}." if where else ""
     presets = getattr(type(instance), "PRESETS", None)
     if presets is not None and "preset" in values:
         # A preset replaces the dimension defaults; keys given beside it still override them.
         name = values["preset"]
         if name not in presets:
-            raise ConfigError(f"{where}.preset: {name!r} is unknown; choose one of "
-                              f"{', '.join(presets)}.")
+            raise refused([(f"{prefix}preset", name)], f"give one of {', '.join(presets)}", flags)
         instance = dataclasses.replace(type(instance)(), preset=name, **presets[name])
     changes = {}
     for key, value in values.items():
         if key not in known:
-            raise ConfigError(
-                f"{where}: unknown key '{key}'; valid keys are {', '.join(sorted(known))}."
-            )
+            raise refused([(f"{prefix}{key}", value)],
+                          f"no such key; use one of {', '.join(sorted(known))}", flags)
         current = getattr(instance, key)
         if dataclasses.is_dataclass(current):
-            changes[key] = merge_config(current, value, f"{where}.{key}")
-        else:
-            expected = type(current)
-            if expected is float and isinstance(value, int) and not isinstance(value, bool):
-                value = float(value)
-            if expected is float and isinstance(value, str) and value.strip().lower() in (
-                    "inf", ".inf", "infinity"):
-                value = float("inf")
-            if not isinstance(value, expected) or (expected is int and isinstance(value, bool)):
-                raise ConfigError(
-                    f"{where}.{key}: expected {expected.__name__}, got {value!r}."
-                )
-            changes[key] = value
+            changes[key] = merge_config(current, value, f"{prefix}{key}", flags)
+            continue
+        expected = type(current)
+        if expected is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if expected is float and isinstance(value, str) and value.strip().lower() in (
+                "inf", ".inf", "infinity"):
+            value = float("inf")
+        if not isinstance(value, expected) or (expected is int and isinstance(value, bool)):
+            raise refused([(f"{prefix}{key}", value)],
+                          f"give {TYPE_NAMES.get(expected, expected.__name__)}", flags)
+        changes[key] = value
     return dataclasses.replace(instance, **changes)
 
 
 def from_dict(values: dict[str, Any], base: BuildConfig | None = None) -> BuildConfig:
-    return merge_config(base or BuildConfig(), values, "config")
+    return merge_config(base or BuildConfig(), values)
 
 
 def load_yaml_config(base: Any, path: str | Path | None,
-                     overrides: dict[str, Any] | None = None) -> Any:
-    """`base` (a config dataclass), then the YAML file at `path` (if any), then `overrides`."""
+                     overrides: dict[str, Any] | None = None,
+                     flags: Mapping[str, str] | None = None) -> Any:
+    """`base` (a config dataclass), then the YAML file at `path` (if any), then `overrides`;
+    flags (key -> flag) are named in errors."""
     import yaml
 
     config = base
@@ -248,11 +328,11 @@ def load_yaml_config(base: Any, path: str | Path | None,
         except yaml.YAMLError as exc:
             raise ConfigError(f"--config {path}: not valid YAML ({exc}).") from None
         try:
-            config = merge_config(config, values, "config")
+            config = merge_config(config, values, flags=flags)
         except ConfigError as exc:
             raise ConfigError(f"--config {path}: {exc}") from None
     if overrides:
-        config = merge_config(config, overrides, "flags")
+        config = merge_config(config, overrides, flags=flags)
     return config
 
 
@@ -265,87 +345,73 @@ FLAGS = {
     "shards.rows_per_shard": "--rows-per-shard",
 }
 
-_INT_AT_LEAST_1 = (lambda v: v >= 1, "an integer of at least 1")
-_INT_AT_LEAST_0 = (lambda v: v >= 0, "an integer of at least 0")
-_POSITIVE = (lambda v: v > 0 and math.isfinite(v), "a finite number above 0")
-_NON_NEGATIVE = (lambda v: v >= 0 and math.isfinite(v), "a finite number of at least 0")
-
-
-def _one_of(*names: str):
-    return (lambda v: v in names, "one of " + ", ".join(names))
-
-
-def _between(low: float, high: float):
-    return (lambda v: low <= v <= high, f"a number in [{low:g}, {high:g}]")
-
-
 # Every range and enum of a build config, by key: (test, what a valid value is).
-RULES: dict[str, tuple] = {
-    "seed": _INT_AT_LEAST_0,
-    "max_objects": _INT_AT_LEAST_0,
-    "ingest.scale_rule": _one_of("min_extent", "max_extent", "none"),
-    "ingest.target_extent": _POSITIVE,
+RULES: dict[str, Rule] = {
+    "seed": integer_at_least(0),
+    "max_objects": integer_at_least(0),
+    "ingest.scale_rule": one_of(("min_extent", "max_extent", "none")),
+    "ingest.target_extent": POSITIVE,
     "ingest.max_faces": (lambda v: v == 0 or v >= 4, "0 (no simplification) or at least 4"),
     "poses.min_prob": (lambda v: 0 <= v < 1, "a number in [0, 1)"),
-    "poses.merge_angle_deg": _between(0, 90),
-    "gripper.preset": _one_of(*GRIPPER_PRESETS),
-    "gripper.max_width": _POSITIVE,
-    "gripper.min_width": _NON_NEGATIVE,
-    "gripper.finger_radius": _NON_NEGATIVE,
-    "gripper.finger_thickness": _POSITIVE,
-    "gripper.finger_breadth": _POSITIVE,
-    "gripper.finger_length": _POSITIVE,
+    "poses.merge_angle_deg": between(0, 90),
+    "gripper.preset": one_of(GRIPPER_PRESETS),
+    "gripper.max_width": POSITIVE,
+    "gripper.min_width": NON_NEGATIVE,
+    "gripper.finger_radius": NON_NEGATIVE,
+    "gripper.finger_thickness": POSITIVE,
+    "gripper.finger_breadth": POSITIVE,
+    "gripper.finger_length": POSITIVE,
     "gripper.tip_depth": (lambda v: math.isfinite(v), "a finite number (metres)"),
-    "gripper.palm_thickness": _POSITIVE,
-    "gripper.palm_width": _POSITIVE,
-    "gripper.palm_breadth": _POSITIVE,
-    "grasps.friction_coef": _POSITIVE,
-    "grasps.target_num_grasps": _INT_AT_LEAST_1,
-    "grasps.num_surface_samples": _INT_AT_LEAST_1,
-    "grasps.num_cone_samples": _INT_AT_LEAST_1,
-    "grasps.coverage_dist": _NON_NEGATIVE,
-    "grasps.coverage_angle_weight": _NON_NEGATIVE,
-    "grasps.table_alignment_deg": _between(0, 90),
+    "gripper.palm_thickness": POSITIVE,
+    "gripper.palm_width": POSITIVE,
+    "gripper.palm_breadth": POSITIVE,
+    "grasps.friction_coef": POSITIVE,
+    "grasps.target_num_grasps": integer_at_least(1),
+    "grasps.num_surface_samples": integer_at_least(1),
+    "grasps.num_cone_samples": integer_at_least(1),
+    "grasps.coverage_dist": NON_NEGATIVE,
+    "grasps.coverage_angle_weight": NON_NEGATIVE,
+    "grasps.table_alignment_deg": between(0, 90),
     "grasps.approach_offset_deg": (lambda v: 0 <= v < 90, "a number in [0, 90)"),
-    "grasps.num_approach_offsets": _INT_AT_LEAST_1,
-    "grasps.approach_dist": _NON_NEGATIVE,
-    "grasps.table_clearance": _NON_NEGATIVE,
-    "quality.friction_coef": _POSITIVE,
-    "quality.num_cone_faces": (lambda v: v >= 3, "an integer of at least 3"),
-    "quality.torque_scaling": _POSITIVE,
-    "quality.sampling": _one_of("sequential", "fixed"),
-    "quality.num_samples": _INT_AT_LEAST_1,
-    "quality.min_samples": _INT_AT_LEAST_1,
-    "quality.max_samples": _INT_AT_LEAST_1,
+    "grasps.num_approach_offsets": integer_at_least(1),
+    "grasps.approach_dist": NON_NEGATIVE,
+    "grasps.table_clearance": NON_NEGATIVE,
+    "quality.friction_coef": POSITIVE,
+    "quality.num_cone_faces": integer_at_least(3),
+    "quality.torque_scaling": POSITIVE,
+    "quality.sampling": one_of(("sequential", "fixed")),
+    "quality.num_samples": integer_at_least(1),
+    "quality.min_samples": integer_at_least(1),
+    "quality.max_samples": integer_at_least(1),
     "quality.confidence": (lambda v: 0 < v < 1, "a number in (0, 1)"),
-    "quality.grip_draws": _INT_AT_LEAST_1,
-    "quality.pyramid_rotation": _one_of("random", "fixed"),
-    "quality.sigma_grasp_trans": _NON_NEGATIVE,
-    "quality.sigma_grasp_rot": _NON_NEGATIVE,
-    "quality.sigma_obj_trans": _NON_NEGATIVE,
-    "quality.sigma_obj_rot": _NON_NEGATIVE,
-    "quality.friction_mean": _NON_NEGATIVE,
-    "quality.friction_std": _NON_NEGATIVE,
+    "quality.grip_draws": integer_at_least(1),
+    "quality.pyramid_rotation": one_of(("random", "fixed")),
+    "quality.sigma_grasp_trans": NON_NEGATIVE,
+    "quality.sigma_grasp_rot": NON_NEGATIVE,
+    "quality.sigma_obj_trans": NON_NEGATIVE,
+    "quality.sigma_obj_rot": NON_NEGATIVE,
+    "quality.friction_mean": NON_NEGATIVE,
+    "quality.friction_std": NON_NEGATIVE,
     "quality.friction_max": (lambda v: v > 0, "a number above 0 (or .inf)"),
-    "quality.label_threshold": _NON_NEGATIVE,
-    "render.height": _INT_AT_LEAST_1,
-    "render.width": _INT_AT_LEAST_1,
-    "render.focal_min": _POSITIVE,
-    "render.focal_max": _POSITIVE,
-    "render.radius_min": _POSITIVE,
-    "render.radius_max": _POSITIVE,
-    "render.polar_min_deg": _between(0, 90),
-    "render.polar_max_deg": _between(0, 90),
-    "render.azimuth_min_deg": _between(-360, 360),
-    "render.azimuth_max_deg": _between(-360, 360),
-    "render.roll_min_deg": _between(-180, 180),
-    "render.roll_max_deg": _between(-180, 180),
-    "render.object_offset": _NON_NEGATIVE,
-    "render.images_per_pose": _INT_AT_LEAST_1,
-    "crops.crop_size": (lambda v: v >= 2, "an integer of at least 2"),
-    "crops.out_size": (lambda v: v >= 2, "an integer of at least 2"),
-    "shards.rows_per_shard": _INT_AT_LEAST_1,
-    "shards.compression": _one_of("lzf", "gzip", "none"),
+    "quality.label_threshold": NON_NEGATIVE,
+    "render.height": integer_at_least(1),
+    "render.width": integer_at_least(1),
+    "render.focal_min": POSITIVE,
+    "render.focal_max": POSITIVE,
+    "render.radius_min": POSITIVE,
+    "render.radius_max": POSITIVE,
+    "render.polar_min_deg": between(0, 90),
+    "render.polar_max_deg": between(0, 90),
+    "render.azimuth_min_deg": between(-360, 360),
+    "render.azimuth_max_deg": between(-360, 360),
+    "render.roll_min_deg": between(-180, 180),
+    "render.roll_max_deg": between(-180, 180),
+    "render.object_offset": NON_NEGATIVE,
+    "render.images_per_pose": integer_at_least(1),
+    "crops.crop_size": integer_at_least(2),
+    "crops.out_size": integer_at_least(2),
+    "shards.rows_per_shard": integer_at_least(1),
+    "shards.compression": one_of(("lzf", "gzip", "none")),
 }
 
 # Pairs that must be ordered: (smaller key, larger key, strictly).
@@ -361,42 +427,23 @@ ORDERED = (
 )
 
 
-def _lookup(config: BuildConfig, key: str) -> Any:
-    value: Any = config
-    for part in key.split("."):
-        value = getattr(value, part)
-    return value
-
-
-def _named(key: str) -> str:
-    return f"{key} ({FLAGS[key]})" if key in FLAGS else key
-
-
 def validate(config: BuildConfig) -> BuildConfig:
-    """Raise ConfigError, one sentence naming the key and its valid values, for any value out of
-    range; called before a build touches its output folder."""
-    for key, (test, valid) in RULES.items():
-        value = _lookup(config, key)
-        if not test(value):
-            raise ConfigError(f"{_named(key)} is {value!r}: give {valid}.")
-    for low, high, strict in ORDERED:
-        a, b = _lookup(config, low), _lookup(config, high)
-        if a > b or (strict and a == b):
-            relation = "below" if strict else "at most"
-            raise ConfigError(f"{_named(low)} is {a!r} and {_named(high)} is {b!r}: "
-                              f"{low} must be {relation} {high}.")
-    render = config.render
-    if config.crops.crop_size > min(render.height, render.width):
-        raise ConfigError(f"crops.crop_size is {config.crops.crop_size} but the rendered image is "
-                          f"{render.height} x {render.width}: give a crop no larger than the image.")
+    """Raise ConfigError, one sentence naming the key, its value and what to give (the grammar of
+    `refused`), for any value out of range; called before a build touches its output folder."""
+    check_rules(config, RULES, FLAGS, ORDERED)
+    crop, render = config.crops.crop_size, config.render
+    if crop > min(render.height, render.width):
+        raise refused([("crops.crop_size", crop), ("render.height", render.height),
+                       ("render.width", render.width)], "give a crop no larger than the image")
     mesh = config.gripper.mesh
     if bool(mesh.fingers) != bool(mesh.palm):
-        raise ConfigError("gripper.mesh: give both fingers and palm mesh files, or neither.")
+        raise refused([("gripper.mesh.fingers", mesh.fingers), ("gripper.mesh.palm", mesh.palm)],
+                      "give both mesh files, or neither")
     for name in ("fingers", "palm"):
         path = getattr(mesh, name)
         if path and not Path(path).is_file():
-            raise ConfigError(f"gripper.mesh.{name} {path}: no such file; give a mesh file "
-                              "trimesh reads.")
+            raise refused([(f"gripper.mesh.{name}", path)],
+                          "no such file; give a mesh file trimesh reads")
     return config
 
 

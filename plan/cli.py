@@ -1,5 +1,6 @@
-"""Command line: `plan grasp` (one depth image in, one grasp out) and `plan eval` (success in
-simulation on held-out meshes). docs/planning.md describes every flag."""
+"""Command line: `plan grasp` (one depth image in, one grasp out), `plan scene` (a mesh rendered
+on the table as a depth image, with its intrinsics and mask, to plan on) and `plan eval` (success
+in simulation on held-out meshes). docs/planning.md describes every flag."""
 
 from __future__ import annotations
 
@@ -8,10 +9,11 @@ import json
 import sys
 from pathlib import Path
 
-from datagen.config import ConfigError
+from datagen.config import ConfigError, integer_at_least, refused
+from datagen.shards import DatasetError
 from plan.images import InputError
 from plan.policy import POLICIES
-from datagen.shards import DatasetError
+from train.config import DEVICES
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -29,7 +31,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int)
     g.add_argument("--out", help="PNG to draw the grasp on the depth image")
     g.add_argument("--json", action="store_true", help="print the grasp as JSON")
-    g.add_argument("--device", choices=("auto", "cpu", "cuda"), default="cpu")
+    g.add_argument("--device", choices=DEVICES, default="auto",
+                   help="auto (cuda if available, as train) | cpu | cuda")
     s = sub.add_parser("scene", help="render a mesh on the table as a depth image to plan on")
     s.add_argument("--mesh", required=True, help="mesh file (any format datagen reads)")
     s.add_argument("--out", required=True, help="folder for depth.npy, depth.png, camera.intr, "
@@ -48,7 +51,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--quality-samples", dest="quality_samples", type=int,
                    help="perturbations per robust quality of a planned grasp (default 100)")
     e.add_argument("--json", action="store_true", help="print the report as JSON")
-    e.add_argument("--device", choices=("auto", "cpu", "cuda"), default="cpu")
+    e.add_argument("--device", choices=DEVICES, default="auto",
+                   help="auto (cuda if available, as train) | cpu | cuda")
     return parser
 
 
@@ -60,6 +64,8 @@ def _grasp(args: argparse.Namespace) -> int:
     from plan.model import load_planning_model
     from plan.policy import plan_grasp
 
+    if args.out and Path(args.out).is_dir():
+        raise InputError(f"--out {args.out}: is a folder; give the path of a PNG file to write.")
     overrides = {k: getattr(args, k) for k in ("policy", "seed") if getattr(args, k) is not None}
     config = load_plan_config(args.config, overrides)
     depth = read_depth(args.depth)
@@ -75,6 +81,7 @@ def _grasp(args: argparse.Namespace) -> int:
         from plan.draw import save_grasp_picture
 
         q = "" if plan.quality is None else f", predicted quality {plan.quality:.3f}"
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         save_grasp_picture(args.out, depth, intr, plan.grasps(), model.max_width,
                            f"{plan.policy}: depth {plan.depth:.3f} m{q}")
     if args.json:
@@ -138,8 +145,9 @@ def _eval(args: argparse.Namespace) -> int:
     from plan.evaluate import EvalError, evaluate_policies, parse_policies
     from plan.model import load_planning_model
 
-    if args.trials < 1:
-        raise EvalError(f"--trials {args.trials}: give at least 1.")
+    test, valid = integer_at_least(1)
+    if not test(args.trials):
+        raise refused([("--trials", args.trials)], f"give {valid}")
     overrides = {k: getattr(args, k) for k in ("seed", "quality_samples")
                  if getattr(args, k) is not None}
     config = load_eval_config(args.config, overrides)
@@ -168,7 +176,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return {"grasp": _grasp, "scene": _scene, "eval": _eval}[args.command](args)
-    except (InputError, ConfigError, DatasetError, EvalError, NoGraspFound, FileNotFoundError) as exc:
+    except (InputError, ConfigError, DatasetError, EvalError, NoGraspFound) as exc:
+        # Only the project's own errors carry a sentence for the user; anything else is a bug
+        # and keeps its traceback.
         print(f"plan {args.command}: {exc}", file=sys.stderr)
         return 2
 

@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from datagen.config import ConfigError, load_yaml_config
+from datagen.config import (Rule, above, at_least, check_rules, integer_at_least,
+                            load_yaml_config, one_of)
 from plan.policy import POLICIES
 
 
@@ -72,45 +73,58 @@ class EvalConfig:
         return dataclasses.asdict(self)
 
 
+# The flags of `plan grasp` and of `plan eval` that set each key, named beside it in errors.
+GRASP_FLAGS = {"policy": "--policy", "seed": "--seed"}
+EVAL_FLAGS = {"seed": "--seed", "quality_samples": "--quality-samples"}
+
+_SHARE: Rule = (lambda v: 0 < v <= 1, "a number in (0, 1]")
+# Every range and enum of a plan config, by key (datagen.config's grammar and rule makers).
+PLAN_RULES: dict[str, Rule] = {
+    "seed": integer_at_least(0),
+    "policy": one_of(POLICIES),  # plan/policy.py: a policy added there is valid here
+    "rank_samples": integer_at_least(1),
+    "batch_size": integer_at_least(1),
+    "inpaint_rescale": _SHARE,
+    "sampler.friction_coef": above(0),
+    "sampler.depth_grad_thresh": above(0),
+    "sampler.downsample_rate": integer_at_least(1),
+    "sampler.max_rejection_samples": integer_at_least(1),
+    "sampler.min_depth_offset": at_least(0),
+    "sampler.depth_window": integer_at_least(0),
+    "sampler.max_edge_pixels": integer_at_least(2),
+    "cem.num_seed_samples": integer_at_least(2),
+    "cem.num_iters": integer_at_least(0),
+    "cem.num_gmm_samples": integer_at_least(1),
+    "cem.elite_frac": _SHARE,
+    "cem.gmm_component_frac": _SHARE,
+    "cem.gmm_reg_covar": above(0),
+}
+PLAN_ORDERED = (("sampler.min_depth_offset", "sampler.max_depth_offset", False),)
+# `plan eval` reads the planning keys under `plan:`
+EVAL_RULES: dict[str, Rule] = {
+    "seed": integer_at_least(0),
+    "quality_samples": integer_at_least(1),
+    "oracle_samples": integer_at_least(1),
+    "oracle_candidates": integer_at_least(1),
+    **{f"plan.{key}": rule for key, rule in PLAN_RULES.items()},
+}
+EVAL_ORDERED = tuple((f"plan.{low}", f"plan.{high}", strict) for low, high, strict in PLAN_ORDERED)
+
+
 def check_plan_config(config: PlanConfig) -> PlanConfig:
-    """Raise ConfigError naming the key if a value cannot work; return config."""
-    s, c = config.sampler, config.cem
-    checks = [
-        (config.policy in POLICIES, "policy", f"one of {', '.join(POLICIES)}"),
-        (config.rank_samples >= 1, "rank_samples", ">= 1"),
-        (config.batch_size >= 1, "batch_size", ">= 1"),
-        (0 < config.inpaint_rescale <= 1, "inpaint_rescale", "in (0, 1]"),
-        (s.friction_coef > 0, "sampler.friction_coef", "> 0"),
-        (s.depth_grad_thresh > 0, "sampler.depth_grad_thresh", "> 0"),
-        (s.downsample_rate >= 1, "sampler.downsample_rate", ">= 1"),
-        (s.max_rejection_samples >= 1, "sampler.max_rejection_samples", ">= 1"),
-        (0 <= s.min_depth_offset <= s.max_depth_offset, "sampler.min_depth_offset",
-         "between 0 and sampler.max_depth_offset"),
-        (s.depth_window >= 0, "sampler.depth_window", ">= 0"),
-        (s.max_edge_pixels >= 2, "sampler.max_edge_pixels", ">= 2"),
-        (c.num_seed_samples >= 2, "cem.num_seed_samples", ">= 2"),
-        (c.num_iters >= 0, "cem.num_iters", ">= 0"),
-        (c.num_gmm_samples >= 1, "cem.num_gmm_samples", ">= 1"),
-        (0 < c.elite_frac <= 1, "cem.elite_frac", "in (0, 1]"),
-        (0 < c.gmm_component_frac <= 1, "cem.gmm_component_frac", "in (0, 1]"),
-        (c.gmm_reg_covar > 0, "cem.gmm_reg_covar", "> 0"),
-    ]
-    for ok, key, rule in checks:
-        if not ok:
-            raise ConfigError(f"plan config {key}: must be {rule}; fix it in the --config file.")
+    """Raise ConfigError naming the key, its flag, its value and what to give if a value cannot
+    work; return config."""
+    check_rules(config, PLAN_RULES, GRASP_FLAGS, PLAN_ORDERED)
     return config
 
 
 def load_plan_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> PlanConfig:
     """Defaults, then the YAML file at `path` (if any), then `overrides` (nested dict)."""
-    return check_plan_config(load_yaml_config(PlanConfig(), path, overrides))
+    return check_plan_config(load_yaml_config(PlanConfig(), path, overrides, GRASP_FLAGS))
 
 
 def load_eval_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> EvalConfig:
     """Defaults, then the YAML file (keys of EvalConfig, planning keys under `plan:`), then flags."""
-    config = load_yaml_config(EvalConfig(), path, overrides)
-    check_plan_config(config.plan)
-    if config.quality_samples < 1 or config.oracle_samples < 1 or config.oracle_candidates < 1:
-        raise ConfigError("plan eval config: quality_samples, oracle_samples and oracle_candidates "
-                          "must each be >= 1.")
+    config = load_yaml_config(EvalConfig(), path, overrides, EVAL_FLAGS)
+    check_rules(config, EVAL_RULES, EVAL_FLAGS, EVAL_ORDERED)
     return config

@@ -102,8 +102,9 @@ def planning_crops(depth: np.ndarray, intr: np.ndarray, grasps: ImageGrasps, max
     return images, z
 
 
-def load_planning_model(run: str | Path, device: str = "cpu") -> PlanningModel:
-    """The run's best checkpoint in eval mode on `device`, with its dataset's settings."""
+def load_planning_model(run: str | Path, device: str = "auto") -> PlanningModel:
+    """The run's best checkpoint in eval mode on `device` (train.config DEVICES: auto picks
+    cuda where available, as train does), with its dataset's settings."""
     run = Path(run)
     if not (run / "best.pt").is_file():
         raise DatasetError(f"--model {run}: no best.pt in it; give a run folder written by "

@@ -6,7 +6,8 @@ import dataclasses
 
 import pytest
 
-from datagen.config import RULES, BuildConfig, ConfigError, load_config, validate
+from datagen.config import FLAGS, RULES, BuildConfig, ConfigError, load_config, validate
+from test_config_grammar import refusal
 
 # One out-of-range or unknown value per checked key.
 BAD = {
@@ -56,10 +57,9 @@ def test_every_rule_has_a_bad_value_here():
 
 @pytest.mark.parametrize("key", sorted(BAD))
 def test_each_bad_value_gets_one_sentence_naming_its_key(key):
-    with pytest.raises(ConfigError) as info:
+    """In the grammar of every config (tests/test_config_grammar.py): key, flag, value, fix."""
+    with pytest.raises(ConfigError, match=refusal(key, BAD[key], FLAGS)):
         validate(_with(key, BAD[key]))
-    message = str(info.value)
-    assert key in message and "\n" not in message and message.endswith(".")
 
 
 def test_defaults_are_valid():

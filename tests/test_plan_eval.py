@@ -189,3 +189,33 @@ def test_a_policy_added_to_the_registry_is_planned_and_evaluated(run, scene, mes
     assert report["first"]["trials"] == 1 and report["first"]["mean_network_evaluations"] == 0
     record = json.loads((out / "trials.jsonl").read_text().splitlines()[0])
     assert record["policy"] == "first" and record["center"] == seen[-1].centers[0].tolist()
+
+
+def test_missing_files_are_the_projects_errors(run, scene, meshes, tmp_path, capsys):
+    """plan's main catches only graspforge's errors: every missing file is one of them, with one
+    sentence naming the flag (a builtin FileNotFoundError would be a traceback)."""
+    missing = str(tmp_path / "missing")
+    depth, intr = str(scene / "depth.npy"), str(scene / "camera.intr")
+    grasp = ["grasp", "--model", str(run), "--depth", depth, "--intr", intr]
+    cases = [
+        (["grasp", "--model", missing, "--depth", depth, "--intr", intr], f"--model {missing}"),
+        (["grasp", "--model", str(run), "--depth", missing, "--intr", intr], f"--depth {missing}"),
+        (["grasp", "--model", str(run), "--depth", depth, "--intr", missing], f"--intr {missing}"),
+        ([*grasp, "--segmask", missing], f"--segmask {missing}"),
+        ([*grasp, "--config", missing], f"--config {missing}"),
+        (["scene", "--mesh", missing, "--out", str(tmp_path / "scene")], f"--mesh {missing}"),
+        (["eval", "--model", str(run), "--meshes", missing, "--trials", "1",
+          "--out", str(tmp_path / "eval")], f"--meshes {missing}"),
+        (["eval", "--model", missing, "--meshes", str(meshes), "--trials", "1",
+          "--out", str(tmp_path / "eval")], f"--model {missing}"),
+    ]
+    for argv, names in cases:
+        capsys.readouterr()
+        assert plan_main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"plan {argv[0]}: {names}") and "\n" not in err, err
+        assert "Traceback" not in err and ("no such" in err or "no best.pt" in err), err
+    # a picture into a folder that does not exist yet: the folder is made
+    picture = tmp_path / "new" / "grasp.png"
+    assert plan_main([*grasp, "--policy", "random", "--out", str(picture)]) == 0
+    assert picture.stat().st_size > 10_000

@@ -113,7 +113,8 @@ def test_auto_is_recorded_resolved(data, tmp_path, monkeypatch):
 def test_unknown_precision_is_refused(data, tmp_path, capsys):
     from datagen.config import ConfigError
 
-    with pytest.raises(ConfigError, match="--precision 'fp16'"):
+    refusal = r"^precision \(--precision\) is 'fp16': give one of fp32, bf16, auto\.$"
+    with pytest.raises(ConfigError, match=refusal):
         load_config(None, {"data": str(data), "out": str(tmp_path), "precision": "fp16"})
 
 

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from datagen.config import ConfigError
+from datagen.config import ConfigError, refused
 from datagen.shards import DatasetError
 from train.config import ARCHS, DEVICES, OPTIMIZERS, SPLITS, load_config, read_run_config, validate
 from train.recipes import RECIPES
@@ -171,7 +171,7 @@ def _fit_seeds(args: argparse.Namespace) -> int:
     except ValueError:
         seeds = []
     if not seeds or len(set(seeds)) != len(seeds):
-        raise ConfigError(f"--seeds {args.seeds!r}: give a comma list of distinct integers, e.g. 0,1,2.")
+        raise refused([("--seeds", args.seeds)], "give a comma list of distinct integers, e.g. 0,1,2")
     if args.seed is not None:
         raise ConfigError("--seed and --seeds: give one of them.")
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
@@ -209,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return _fit(args) if args.command == "fit" else _eval(args)
     except (DatasetError, ConfigError) as exc:
-        print(f"train {args.command}: error: {exc}", file=sys.stderr)
+        print(f"train {args.command}: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"train {args.command}: interrupted; continue with `train fit --out ... --resume`.",

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from datagen.config import ConfigError, load_yaml_config, merge_config
+from datagen.config import (ConfigError, Rule, at_least, check_rules, integer_at_least,
+                            load_yaml_config, merge_config, one_of, refused)
 from train.models import NETWORKS
 from train.recipes import INITS, RECIPES
 from train.precision import PRECISIONS
@@ -82,51 +83,61 @@ class TrainConfig:
 
     def aug_set(self) -> frozenset[str]:
         """The switched-on augmentations named by `aug`."""
-        if self.aug == "none":
-            return frozenset()
-        if self.aug == "all":
-            return frozenset(AUGMENTATIONS)
-        names = frozenset(a.strip() for a in self.aug.split(",") if a.strip())
-        return names
+        return augmentations(self.aug)
 
     def resolved_lr(self) -> float:
         return self.lr if self.lr > 0 else REFERENCE_LR[self.optimizer]
 
 
+def augmentations(aug: str) -> frozenset[str]:
+    """The augmentations the `aug` value names (none | all | a comma list)."""
+    if aug == "none":
+        return frozenset()
+    if aug == "all":
+        return frozenset(AUGMENTATIONS)
+    return frozenset(a.strip() for a in aug.split(",") if a.strip())
+
+
+def _names_augmentations(aug: str) -> bool:
+    names = augmentations(aug)
+    return aug in ("none", "all") or (bool(names) and names <= set(AUGMENTATIONS))
+
+
+# The flag of `train fit` that sets each key, named beside it in errors.
+FLAGS = {key: "--" + key.replace("_", "-") for key in (
+    "data", "out", "split", "val_fraction", "test_fraction", "recipe", "arch", "aug", "epochs",
+    "steps", "seed", "batch_size", "lr", "optimizer", "workers", "device", "precision",
+    "compile")}
+
+# Every range and enum of a train config, by key (datagen.config's grammar and rule makers).
+RULES: dict[str, Rule] = {
+    "split": one_of(SPLITS),
+    "arch": one_of(ARCHS),
+    "optimizer": one_of(OPTIMIZERS),
+    "device": one_of(DEVICES),
+    "class_weight": one_of(("none", "balanced")),
+    "precision": one_of(PRECISIONS),
+    "aug": (_names_augmentations, f"none, all, or a comma list of {','.join(AUGMENTATIONS)}"),
+    "recipe": one_of(RECIPES),
+    "init": one_of(INITS),
+    "train_fraction": (lambda v: v < 1.0, "a number in (0, 1), or 0 (unused)"),
+    "seed": integer_at_least(0),
+    "lr_decay_epochs": at_least(0),
+    **{key: integer_at_least(1) for key in ("batch_size", "lr_decay_steps", "block_rows",
+                                             "window_batches", "checkpoint_every", "log_every",
+                                             "gp_grid")},
+    **{key: integer_at_least(0) for key in ("epochs", "steps", "workers", "eval_every")},
+}
+
+
 def validate(config: TrainConfig) -> TrainConfig:
-    """Raise ConfigError naming the key and its valid values for anything out of range."""
-    choices = {"split": SPLITS, "arch": ARCHS, "optimizer": OPTIMIZERS, "device": DEVICES,
-               "class_weight": ("none", "balanced")}
-    for key, valid in choices.items():
-        if getattr(config, key) not in valid:
-            raise ConfigError(
-                f"--{key.replace('_', '-')} {getattr(config, key)!r}: choose one of {', '.join(valid)}."
-            )
-    if config.precision not in PRECISIONS:
-        raise ConfigError(f"--precision {config.precision!r}: choose one of {', '.join(PRECISIONS)}.")
-    unknown = config.aug_set() - set(AUGMENTATIONS)
-    if unknown or (config.aug not in ("none", "all") and not config.aug_set()):
-        raise ConfigError(
-            f"--aug {config.aug!r}: give none, all, or a comma list of {','.join(AUGMENTATIONS)}."
-        )
+    """Raise ConfigError naming the key, its flag, its value and what to give (datagen.config's
+    grammar) for anything out of range; return config with its fractions resolved."""
+    check_rules(config, RULES, FLAGS)
     config = _resolve_fractions(config)
-    if config.recipe not in RECIPES or config.init not in INITS:
-        key, valid = ("recipe", RECIPES) if config.recipe not in RECIPES else ("init", INITS)
-        raise ConfigError(f"--{key} {getattr(config, key)!r}: choose one of {', '.join(valid)}.")
-    if config.lr_decay_epochs < 0:
-        raise ConfigError(f"lr_decay_epochs {config.lr_decay_epochs}: must not be negative.")
-    positive = {"batch_size": config.batch_size, "lr_decay_steps": config.lr_decay_steps,
-                "block_rows": config.block_rows, "window_batches": config.window_batches,
-                "checkpoint_every": config.checkpoint_every, "log_every": config.log_every,
-                "gp_grid": config.gp_grid}
-    for key, value in positive.items():
-        if value < 1:
-            raise ConfigError(f"--{key.replace('_', '-')} {value}: give a positive integer.")
-    for key in ("epochs", "steps", "workers", "eval_every"):
-        if getattr(config, key) < 0:
-            raise ConfigError(f"--{key.replace('_', '-')} {getattr(config, key)}: must not be negative.")
     if config.steps == 0 and config.epochs == 0:
-        raise ConfigError("--epochs 0 with --steps 0 trains nothing; give one of them > 0.")
+        raise refused([("epochs", 0), ("steps", 0)], "that trains nothing; give one of them above 0",
+                      FLAGS)
     return config
 
 
@@ -136,26 +147,25 @@ def _resolve_fractions(config: TrainConfig) -> TrainConfig:
     to 0). ConfigError naming the keys when a side would be empty or the shares exceed 1."""
     test, val = config.test_fraction, config.val_fraction
     if config.train_fraction > 0:
-        if not config.train_fraction < 1.0:
-            raise ConfigError(f"train_fraction {config.train_fraction}: give a value in (0, 1).")
         val = round(1.0 - config.train_fraction - test, 10)
         if val <= 0:
-            raise ConfigError(f"train_fraction {config.train_fraction} with --test-fraction {test} "
-                              "leaves no validation side; drop train_fraction and give "
-                              "--val-fraction and --test-fraction.")
+            raise refused([("train_fraction", config.train_fraction), ("test_fraction", test)],
+                          "they leave no validation side; drop train_fraction and give "
+                          "--val-fraction and --test-fraction", FLAGS)
     if not 0.0 <= test < 1.0 or not 0.0 < val < 1.0 or val + test >= 1.0:
-        raise ConfigError(f"--val-fraction {val} and --test-fraction {test}: give shares with "
-                          "val > 0, test >= 0 and val + test < 1.")
+        raise refused([("val_fraction", val), ("test_fraction", test)],
+                      "give shares with val_fraction above 0, test_fraction at least 0 and "
+                      "their sum below 1", FLAGS)
     return dataclasses.replace(config, val_fraction=val, test_fraction=test, train_fraction=0.0)
 
 
 def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> TrainConfig:
     """Defaults, then the YAML file at `path` (if any), then `overrides` (flat dict of keys).
     A `recipe` (in either) replaces the defaults it names before the file and flags apply."""
-    config = load_yaml_config(TrainConfig(), path, overrides)
+    config = load_yaml_config(TrainConfig(), path, overrides, FLAGS)
     if RECIPES.get(config.recipe):
         base = dataclasses.replace(TrainConfig(), recipe=config.recipe, **RECIPES[config.recipe])
-        config = load_yaml_config(base, path, overrides)
+        config = load_yaml_config(base, path, overrides, FLAGS)
     return validate(config)
 
 
@@ -170,7 +180,11 @@ def read_run_config(run: str | Path) -> TrainConfig:
         raise ConfigError(f"{path}: not valid JSON; the run folder is damaged.") from None
     if isinstance(values, dict):
         values = _older_run_config(values, Path(run))
-    return validate(merge_config(TrainConfig(), values, str(path)))
+    try:
+        config = merge_config(TrainConfig(), values, flags=FLAGS)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    return validate(config)
 
 
 def _older_run_config(values: dict[str, Any], run: Path) -> dict[str, Any]:
