@@ -134,6 +134,36 @@ def sample_image_grasps(depth: np.ndarray, intr: np.ndarray, num_samples: int,
     depth : (H, W) metres without holes (inpaint first); intr : (4,) fx, fy, cx, cy.
     Returns ImageGrasps (k <= num_samples) and contacts (k, 2, 2): the two edge pixels (row, col).
     """
+    pixels, normals = _sampled_edges(depth, config, segmask, rng)
+    empty = ImageGrasps.make(np.zeros((0, 2)), np.zeros(0), np.zeros(0)), np.zeros((0, 2, 2))
+    if len(pixels) < 2 or num_samples < 1:
+        return empty
+    max_px = max_width * float(intr[0]) / float(depth[depth > 0].min())
+    i, j = _antipodal_pairs(pixels, normals, max_px, np.cos(np.arctan(config.friction_coef)))
+    if len(i) == 0:
+        return empty
+    order = rng.permutation(len(i))[: config.max_rejection_samples]
+    i, j = i[order], j[order]
+    p1, p2 = pixels[i].astype(np.float64), pixels[j].astype(np.float64)
+    # 3-D distance of the two edge points, from their pixels and depths.
+    fits = np.linalg.norm(_edge_points(depth, intr, p1) - _edge_points(depth, intr, p2),
+                          axis=1) <= max_width
+    centers = 0.5 * (p1 + p2)
+    axis = p2 - p1
+    angles = np.arctan2(axis[:, 0], axis[:, 1])
+    surface = surface_depth(depth, centers, config.depth_window)
+    depths = surface + rng.uniform(config.min_depth_offset, config.max_depth_offset, len(i))
+    unit = axis / np.linalg.norm(axis, axis=1, keepdims=True)
+    kept = _spread_out(centers, unit, np.flatnonzero(fits & (surface > 0)), config, num_samples)
+    grasps = ImageGrasps.make(centers[kept], angles[kept], depths[kept])
+    return grasps, np.stack([p1[kept], p2[kept]], axis=1)
+
+
+def _sampled_edges(depth: np.ndarray, config: SamplerConfig, segmask: np.ndarray | None,
+                   rng: np.random.Generator):
+    """The depth edges (pixels (m, 2), normals (m, 2)) the sampler may use: within
+    max_dist_from_center of the image centre, min_dist_from_boundary from its border, and at
+    most max_edge_pixels of them (a random subset beyond)."""
     height, width = depth.shape
     pixels, normals = depth_edges(depth, config, segmask)
     centre = np.array([(height - 1) / 2, (width - 1) / 2])
@@ -145,12 +175,13 @@ def sample_image_grasps(depth: np.ndarray, intr: np.ndarray, num_samples: int,
     if len(pixels) > config.max_edge_pixels:
         pick = np.sort(rng.choice(len(pixels), config.max_edge_pixels, replace=False))
         pixels, normals = pixels[pick], normals[pick]
-    empty = ImageGrasps.make(np.zeros((0, 2)), np.zeros(0), np.zeros(0)), np.zeros((0, 2, 2))
-    if len(pixels) < 2 or num_samples < 1:
-        return empty
+    return pixels, normals
 
-    cos_cone = np.cos(np.arctan(config.friction_coef))
-    max_px = max_width * float(intr[0]) / float(depth[depth > 0].min())
+
+def _antipodal_pairs(pixels: np.ndarray, normals: np.ndarray, max_px: float, cos_cone: float):
+    """Index arrays (i, j), i < j, of the edge pairs whose normals point within the friction
+    cones of opposite ways, closer than max_px pixels, with the line between them inside both
+    cones (each normal within the cone of the outward line direction)."""
     normal_ip = normals @ normals.T
     diff = pixels[:, None, :] - pixels[None, :, :]  # p1 - p2
     dist = np.linalg.norm(diff, axis=2)
@@ -159,38 +190,37 @@ def sample_image_grasps(depth: np.ndarray, intr: np.ndarray, num_samples: int,
     v = diff[i, j] / dist[i, j, None]  # unit p1 - p2: contact 1's outward direction
     antipodal = ((np.einsum("ij,ij->i", normals[i], v) > cos_cone)
                  & (np.einsum("ij,ij->i", normals[j], -v) > cos_cone))
-    i, j = i[antipodal], j[antipodal]
-    if len(i) == 0:
-        return empty
-    order = rng.permutation(len(i))[: config.max_rejection_samples]
-    i, j = i[order], j[order]
-    p1, p2 = pixels[i].astype(np.float64), pixels[j].astype(np.float64)
+    return i[antipodal], j[antipodal]
 
-    # 3-D distance of the two edge points, from their pixels and depths.
+
+def _edge_points(depth: np.ndarray, intr: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """(n, 3) camera-frame points of pixels (n, 2) (row, col) at the image's depth there."""
     fx, fy, cx, cy = (float(x) for x in intr)
+    z = depth[pixels[:, 0].astype(int), pixels[:, 1].astype(int)]
+    return np.stack([(pixels[:, 1] - cx) / fx * z, (pixels[:, 0] - cy) / fy * z, z], axis=1)
 
-    def cloud(p):
-        z = depth[p[:, 0].astype(int), p[:, 1].astype(int)]
-        return np.stack([(p[:, 1] - cx) / fx * z, (p[:, 0] - cy) / fy * z, z], axis=1)
 
-    fits = np.linalg.norm(cloud(p1) - cloud(p2), axis=1) <= max_width
-    centers = 0.5 * (p1 + p2)
-    axis = p2 - p1
-    angles = np.arctan2(axis[:, 0], axis[:, 1])
-    win = config.depth_window
+def surface_depth(depth: np.ndarray, centers: np.ndarray, window: int) -> np.ndarray:
+    """(n,) the minimum depth within `window` pixels of each centre (n, 2) (row, col), rounded
+    to the nearest pixel and clipped into the image."""
+    height, width = depth.shape
     r = np.clip(np.rint(centers[:, 0]).astype(int), 0, height - 1)
     c = np.clip(np.rint(centers[:, 1]).astype(int), 0, width - 1)
-    surface = np.full(len(i), np.inf)
-    for dr in range(-win, win + 1):
-        for dc in range(-win, win + 1):
+    surface = np.full(len(centers), np.inf)
+    for dr in range(-window, window + 1):
+        for dc in range(-window, window + 1):
             rr, cc = np.clip(r + dr, 0, height - 1), np.clip(c + dc, 0, width - 1)
             surface = np.minimum(surface, depth[rr, cc])
-    offsets = rng.uniform(config.min_depth_offset, config.max_depth_offset, len(i))
-    depths = surface + offsets
-    unit = axis / np.linalg.norm(axis, axis=1, keepdims=True)
+    return surface
 
+
+def _spread_out(centers: np.ndarray, unit: np.ndarray, candidates: np.ndarray,
+                config: SamplerConfig, num_samples: int) -> np.ndarray:
+    """Indices of up to num_samples of `candidates`, in order, each at least min_grasp_dist
+    (pixels + angle_dist_weight (2/pi) arccos|a1.a2| of the unit jaw axes) from every one
+    kept before it."""
     kept: list[int] = []
-    for k in np.flatnonzero(fits & (surface > 0)):
+    for k in candidates:
         if kept:
             gap = np.linalg.norm(centers[kept] - centers[k], axis=1)
             cos = np.minimum(np.abs(unit[kept] @ unit[k]), 1.0)
@@ -200,6 +230,4 @@ def sample_image_grasps(depth: np.ndarray, intr: np.ndarray, num_samples: int,
         kept.append(k)
         if len(kept) == num_samples:
             break
-    kept = np.asarray(kept, dtype=np.int64)
-    grasps = ImageGrasps.make(centers[kept], angles[kept], depths[kept])
-    return grasps, np.stack([p1[kept], p2[kept]], axis=1)
+    return np.asarray(kept, dtype=np.int64)
