@@ -17,12 +17,13 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from datagen.atomic import write_text_atomic
 from datagen.shards import DatasetError
 from train.checkpoint import load_network, pick_device
-from train.config import read_run_config
-from train.data import open_dataset
+from train.config import TrainConfig, read_run_config
+from train.data import Dataset, open_dataset
 from train.fit import predict
 from train.loader import BlockShuffleStream
 from train.metrics import fit_temperature, margins, probabilities, reliability, summarise
@@ -70,38 +71,12 @@ def evaluate(run: str | Path, data: str | Path | None = None, device: str = "aut
         raise DatasetError(f"{run}/split.json: no {SIDES[side]} rows (a run split in two, by an "
                            "older graspforge or with --test-fraction 0); use --side val.")
     other = open_dataset(data) if data is not None else None
-    reports = {}
+    reports, scores = {}, {}
     for name, file in (("best", "best.pt"), ("final", "last.pt")):
         if name == "final" and not (run / file).is_file():
             continue  # a run folder copied without its training state
-        model, checkpoint = load_network(run / file, torch_device)
-        norm = checkpoint.get("norm") or load_normalisation(run)
-
-        def logits_of(dataset, subset):
-            if dataset.out_size != checkpoint["out_size"]:
-                raise DatasetError(f"--data {dataset.root}: {dataset.out_size} px crops but the run "
-                                   f"was trained on {checkpoint['out_size']} px; give a dataset of "
-                                   "that size.")
-            stream = BlockShuffleStream(dataset, subset, config.batch_size, shuffle=False,
-                                        block_rows=config.block_rows,
-                                        window_batches=config.window_batches)
-            return predict(model, stream, norm, torch_device, workers)
-
-        val_labels, val_logits = logits_of(train_data, rows["val"])
-        temperature = fit_temperature(val_labels, val_logits)  # validation only, whatever is scored
-        if other is not None:
-            labels, logits = logits_of(other, np.arange(len(other)))
-            source, fitted_on = f"every row of {other.root}", f"the run's validation side of {config.data}"
-        elif side == "val":
-            labels, logits, source = val_labels, val_logits, f"validation side of {config.data}"
-            fitted_on = "these same rows (optimistic; see calibrated_held_out)"
-        else:
-            labels, logits = logits_of(train_data, rows["test"])
-            source, fitted_on = f"test side of {config.data}", f"the validation side of {config.data}"
-        reports[name] = scored(labels, logits, temperature, fitted_on, held_out=other is None and side == "val")
-        reports[name].update(data=source, checkpoint_step=checkpoint["step"])
-        if name == "best":
-            best_labels, best_logits, best_t = labels, logits, temperature
+        reports[name], scores[name] = score_checkpoint(run / file, config, train_data, rows,
+                                                       other, side, torch_device, workers)
     report = {"run": str(run), "side": "data" if other is not None else side, **reports["best"]}
     if "final" in reports:
         report["final"] = {k: v for k, v in reports["final"].items() if k != "reliability"}
@@ -109,9 +84,53 @@ def evaluate(run: str | Path, data: str | Path | None = None, device: str = "aut
     if plots:
         from train.plots import write_plots
 
-        write_plots(run, best_labels, probabilities(best_logits), probabilities(best_logits, best_t),
-                    best_t)
+        labels, logits, temperature = scores["best"]
+        write_plots(run, labels, probabilities(logits), probabilities(logits, temperature),
+                    temperature)
     return report
+
+
+def score_checkpoint(path: Path, config: TrainConfig, train_data: Dataset,
+                     rows: dict[str, np.ndarray], other: Dataset | None, side: str,
+                     device: torch.device, workers: int = 0):
+    """The report of the checkpoint at `path` (`scored`, with its data and step) on the `side`
+    rows of the run's split, or on every row of `other`, with its temperature fitted on the
+    validation rows; and (labels, logits, temperature) for the plots."""
+    model, checkpoint = load_network(path, device)
+    norm = checkpoint.get("norm") or load_normalisation(path.parent)
+    where = config.data
+    val_labels, val_logits = checkpoint_logits(model, checkpoint, norm, train_data, rows["val"],
+                                               config, device, workers)
+    temperature = fit_temperature(val_labels, val_logits)  # validation only, whatever is scored
+    if other is not None:
+        labels, logits = checkpoint_logits(model, checkpoint, norm, other, np.arange(len(other)),
+                                           config, device, workers)
+        source, fitted_on = f"every row of {other.root}", f"the run's validation side of {where}"
+    elif side == "val":
+        labels, logits, source = val_labels, val_logits, f"validation side of {where}"
+        fitted_on = "these same rows (optimistic; see calibrated_held_out)"
+    else:
+        labels, logits = checkpoint_logits(model, checkpoint, norm, train_data, rows["test"],
+                                           config, device, workers)
+        source, fitted_on = f"test side of {where}", f"the validation side of {where}"
+    report = scored(labels, logits, temperature, fitted_on, held_out=other is None and side == "val")
+    report.update(data=source, checkpoint_step=checkpoint["step"])
+    return report, (labels, logits, temperature)
+
+
+def checkpoint_logits(model: torch.nn.Module, checkpoint: dict, norm: dict, dataset: Dataset,
+                      rows: np.ndarray, config: TrainConfig, device: torch.device,
+                      workers: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(labels (n,), logits (n, 2)) of the checkpoint's network on `rows` of `dataset`, read in
+    the run's blocks and batches; DatasetError if the dataset's crops are not the size the
+    checkpoint was trained on."""
+    if dataset.out_size != checkpoint["out_size"]:
+        raise DatasetError(f"--data {dataset.root}: {dataset.out_size} px crops but the run "
+                           f"was trained on {checkpoint['out_size']} px; give a dataset of "
+                           "that size.")
+    stream = BlockShuffleStream(dataset, rows, config.batch_size, shuffle=False,
+                                block_rows=config.block_rows, window_batches=config.window_batches)
+    return predict(model, stream, norm, device, workers)
 
 
 def scored(labels: np.ndarray, logits: np.ndarray, temperature: float, fitted_on: str,

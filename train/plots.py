@@ -22,16 +22,25 @@ def _save(fig, path: Path) -> Path:
 
 def write_plots(run: Path, labels: np.ndarray, probs: np.ndarray, calibrated: np.ndarray,
                 temperature: float) -> list[Path]:
-    """calibration.png, roc.png, pr.png and learning_curves.png in `run`; returns their paths."""
+    """calibration.png, roc.png, pr.png and learning_curves.png in `run`; returns their paths.
+    labels (N,) 0/1, probs (N,) raw and calibrated (N,) temperature-scaled P(robust)."""
     import matplotlib
 
     matplotlib.use("Agg")
+    return [plot_calibration(run / "calibration.png", labels, probs, calibrated, temperature),
+            plot_roc(run / "roc.png", labels, probs),
+            plot_precision_recall(run / "pr.png", labels, probs),
+            plot_learning_curves(run / "learning_curves.png", run / "log.csv")]
+
+
+def plot_calibration(path: Path, labels: np.ndarray, probs: np.ndarray, calibrated: np.ndarray,
+                     temperature: float) -> Path:
+    """The seed paper's figure: reliability bars of the raw and the temperature-scaled
+    probabilities above, the predictions per bin (log scale) below."""
     import matplotlib.pyplot as plt
 
-    from train.metrics import N_BINS, precision_recall_curve, reliability, roc_auc, roc_curve
+    from train.metrics import N_BINS, reliability
 
-    paths = []
-    # calibration: the seed paper's figure, reliability bars above and counts per bin below
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(5, 6), sharex=True,
                                       gridspec_kw={"height_ratios": [3, 1]})
     width = 1.0 / N_BINS
@@ -47,7 +56,14 @@ def write_plots(run: Path, labels: np.ndarray, probs: np.ndarray, calibrated: np
     bottom.set_yscale("log")
     bottom.set_ylabel("predictions")
     bottom.set_xlabel("predicted P(robust)")
-    paths.append(_save(fig, run / "calibration.png"))
+    return _save(fig, path)
+
+
+def plot_roc(path: Path, labels: np.ndarray, probs: np.ndarray) -> Path:
+    """The ROC curve, with its AUC."""
+    import matplotlib.pyplot as plt
+
+    from train.metrics import roc_auc, roc_curve
 
     fpr, tpr, _ = roc_curve(labels, probs)
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
@@ -56,7 +72,14 @@ def write_plots(run: Path, labels: np.ndarray, probs: np.ndarray, calibrated: np
     ax.set_xlabel("false positive rate")
     ax.set_ylabel("true positive rate")
     ax.legend(loc="lower right")
-    paths.append(_save(fig, run / "roc.png"))
+    return _save(fig, path)
+
+
+def plot_precision_recall(path: Path, labels: np.ndarray, probs: np.ndarray) -> Path:
+    """The precision-recall curve, as a step plot."""
+    import matplotlib.pyplot as plt
+
+    from train.metrics import precision_recall_curve
 
     precision, recall, _ = precision_recall_curve(labels, probs)
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
@@ -64,9 +87,15 @@ def write_plots(run: Path, labels: np.ndarray, probs: np.ndarray, calibrated: np
     ax.set_xlabel("recall")
     ax.set_ylabel("precision")
     ax.set_ylim(0, 1.02)
-    paths.append(_save(fig, run / "pr.png"))
+    return _save(fig, path)
 
-    with open(run / "log.csv", newline="") as handle:
+
+def plot_learning_curves(path: Path, log_csv: Path) -> Path:
+    """Loss and accuracy per step of the run's log.csv, train rows (a running mean when there
+    are many) and validation rows."""
+    import matplotlib.pyplot as plt
+
+    with open(log_csv, newline="") as handle:
         rows = list(csv.DictReader(handle))
     fig, (loss_ax, acc_ax) = plt.subplots(1, 2, figsize=(9, 3.5))
     for phase, style in (("train", "-"), ("val", "o-")):
@@ -82,5 +111,4 @@ def write_plots(run: Path, labels: np.ndarray, probs: np.ndarray, calibrated: np
     for ax in (loss_ax, acc_ax):
         ax.set_xlabel("step")
         ax.legend()
-    paths.append(_save(fig, run / "learning_curves.png"))
-    return paths
+    return _save(fig, path)
