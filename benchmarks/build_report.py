@@ -1,6 +1,6 @@
 """Per-object statistics of a finished `datagen build`: the figures a large build is judged by.
 
-Reads the dataset's manifest (through `datagen.inspect.dataset_stats`) and prints the size on
+Reads the dataset's manifest (through `datagen.stats.dataset_stats`) and prints the size on
 disk, the datapoint count and positive rate, the spread of datapoints, poses and positive rate
 over objects, the worker seconds per stage summed over objects, and why objects were skipped.
 The build's wall time is not in the manifest; measure it around the build command
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.inspect import dataset_stats
+from datagen.stats import dataset_stats
 
 
 def _spread(values: list[float], fmt: str = "{:.0f}") -> str:

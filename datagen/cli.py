@@ -192,7 +192,7 @@ def _merge(args) -> int:
 
 
 def _stats(args) -> int:
-    from .inspect import dataset_stats, format_stats
+    from .stats import dataset_stats, format_stats
 
     stats = dataset_stats(args.dataset)
     print(json.dumps(stats, indent=2) if args.json else format_stats(stats))
@@ -208,7 +208,7 @@ def _verify(args) -> int:
 
 
 def _show(args) -> int:
-    from .inspect import show_montage
+    from .montage import show_montage
 
     _check_positive("-n", args.n)
     show_montage(args.dataset, args.out, n=args.n, seed=args.seed)

@@ -14,9 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_write, write_json_atomic
-from .inspect import read_shard
 from .schema import FIELDS
-from .shards import DatasetError, read_manifest, shard_files
+from .shards import DatasetError, listed_rows, read_manifest, read_shard, rows_mismatch, shard_files
 
 # Dex-Net field -> (our field, dtype written). Dex-Net's names first, then our extras.
 EXPORT_FIELDS: dict[str, tuple[str, np.dtype]] = {
@@ -70,19 +69,48 @@ def export_dexnet(dataset_dir: str | Path, out_dir: str | Path, rows_per_file: i
     tensors.mkdir(parents=True, exist_ok=True)
 
     label_maps: dict[str, dict[int, int]] = {name: {} for name in LABEL_FIELDS}
-    pending: list[dict[str, np.ndarray]] = []  # converted rows not yet written, < rows_per_file
-    pending_rows = 0
-    file_number = 0
-    datapoints = 0
-    out_size = None
-    listed_rows = {dataset_dir / entry["file"]: entry.get("rows") for entry in manifest["shards"]}
+    datapoints, file_number, out_size = _write_tensors(
+        paths, listed_rows(dataset_dir, manifest), tensors, rows_per_file, label_maps)
+    if out_size is None:
+        out_size = int(manifest.get("out_size", manifest.get("config", {})
+                                    .get("crops", {}).get("out_size", 32)))
+    fields = _field_specs(out_size)
+    write_json_atomic(out_dir / "id_maps.json", _id_maps(label_maps, manifest))
+    write_json_atomic(out_dir / "metadata.json", {
+        "exported_from": str(dataset_dir.resolve()),
+        "schema_version": manifest.get("schema_version"),
+        "config_hash": manifest.get("config_hash"),
+        "seed": manifest.get("seed"),
+        "label_threshold": manifest.get("label_threshold"),
+        "label_metric": "robust_ferrari_canny",
+        "num_datapoints": datapoints,
+        "field_sources": {name: source for name, (source, _) in EXPORT_FIELDS.items()},
+    })
+    write_json_atomic(out_dir / "config.json",
+                      {"datapoints_per_file": rows_per_file, "fields": fields})
+    return {
+        "out_dir": str(out_dir),
+        "datapoints": datapoints,
+        "files": file_number,
+        "rows_per_file": rows_per_file,
+        "fields": list(fields),
+        "labels": {name: len(m) for name, m in label_maps.items()},
+    }
 
+
+def _write_tensors(paths: list[Path], listed: dict, tensors: Path, rows_per_file: int,
+                   label_maps: dict[str, dict[int, int]]) -> tuple[int, int, int | None]:
+    """Stream the shards at `paths` into tensors/ files of rows_per_file rows (the last
+    shorter), extending `label_maps`; returns (datapoints, files, crop size or None)."""
+    pending: list[dict[str, np.ndarray]] = []  # converted rows not yet written, < rows_per_file
+    pending_rows = file_number = datapoints = 0
+    out_size = None
     for path in paths:
         rows = read_shard(path, SOURCE_FIELDS)
         n = len(rows["label"])
-        if listed_rows.get(path) is not None and listed_rows[path] != n:
-            raise DatasetError(f"{path}: holds {n} rows but the manifest lists "
-                               f"{listed_rows[path]}; rebuild the dataset.")
+        mismatch = rows_mismatch(path, n, listed)
+        if mismatch:
+            raise DatasetError(f"{mismatch}; rebuild the dataset.")
         if n == 0:
             continue
         size = rows["depth_ims"].shape[1]
@@ -104,11 +132,11 @@ def export_dexnet(dataset_dir: str | Path, out_dir: str | Path, rows_per_file: i
     if pending_rows:
         _write_tensor_file(tensors, file_number, _concat(pending))
         file_number += 1
+    return datapoints, file_number, out_size
 
-    if out_size is None:
-        out_size = int(manifest.get("out_size", manifest.get("config", {})
-                                    .get("crops", {}).get("out_size", 32)))
-    fields = _field_specs(out_size)
+
+def _id_maps(label_maps: dict[str, dict[int, int]], manifest: dict) -> dict:
+    """id_maps.json: per label field, its id field, the id of each label and (objects) names."""
     names = {obj.get("object_id"): obj.get("name") for obj in manifest.get("objects", [])}
     id_maps = {}
     for label_field, id_field in LABEL_FIELDS.items():
@@ -116,27 +144,7 @@ def export_dexnet(dataset_dir: str | Path, out_dir: str | Path, rows_per_file: i
         id_maps[label_field] = {"id_field": id_field, "ids": ids}
         if id_field == "object_id":
             id_maps[label_field]["names"] = [names.get(i) for i in ids]
-    write_json_atomic(out_dir / "id_maps.json", id_maps)
-    write_json_atomic(out_dir / "metadata.json", {
-        "exported_from": str(dataset_dir.resolve()),
-        "schema_version": manifest.get("schema_version"),
-        "config_hash": manifest.get("config_hash"),
-        "seed": manifest.get("seed"),
-        "label_threshold": manifest.get("label_threshold"),
-        "label_metric": "robust_ferrari_canny",
-        "num_datapoints": datapoints,
-        "field_sources": {name: source for name, (source, _) in EXPORT_FIELDS.items()},
-    })
-    write_json_atomic(out_dir / "config.json",
-                      {"datapoints_per_file": rows_per_file, "fields": fields})
-    return {
-        "out_dir": str(out_dir),
-        "datapoints": datapoints,
-        "files": file_number,
-        "rows_per_file": rows_per_file,
-        "fields": list(fields),
-        "labels": {name: len(m) for name, m in label_maps.items()},
-    }
+    return id_maps
 
 
 def _to_dexnet(rows: dict[str, np.ndarray], label_maps: dict[str, dict[int, int]]) -> dict:

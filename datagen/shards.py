@@ -3,7 +3,10 @@
 `ShardWriter` cuts a stream of rows into shards of a fixed number of rows; `write_shard` writes
 one shard deterministically (identical rows give identical bytes). Every shard is written under
 a temporary name and renamed when whole (datagen/atomic.py), so a shard file that exists is
-complete. The manifest lives in datagen/manifest.py; its reader is re-exported here.
+complete. Readers: `shard_files`, `iter_shards`, `read_fields`, `read_shard`, with the checks
+every reader of a shard shares (`require_fields`, `rows_mismatch` against the manifest). The
+manifest lives in datagen/manifest.py; its reader and DatasetError are imported here, the
+public home of the dataset readers (docs/api.md).
 """
 
 from __future__ import annotations
@@ -16,7 +19,6 @@ import h5py
 import numpy as np
 
 from .atomic import atomic_write
-# DatasetError and read_manifest are imported from here by train/, inspect and export.
 from .manifest import DatasetError, ShardEntry, read_manifest
 from .schema import FIELDS, SCHEMA_VERSION, SHARD_DIR, SHARD_PATTERN, check_rows
 
@@ -151,3 +153,36 @@ def read_fields(folder: str | Path, fields: tuple[str, ...]) -> dict[str, np.nda
     if not parts:
         return {name: np.zeros((0,) + (), dtype=FIELDS[name][0]) for name in fields}
     return {name: np.concatenate([p[name] for p in parts]) for name in fields}
+
+
+def require_fields(shard: h5py.File, path: str | Path, fields: Iterable[str]) -> None:
+    """DatasetError naming the shard at `path` and the `fields` its open file lacks, if any."""
+    missing = [name for name in fields if name not in shard]
+    if missing:
+        raise DatasetError(f"{path}: missing fields {', '.join(missing)}; rebuild the dataset.")
+
+
+def read_shard(path: Path, fields: tuple[str, ...], rows: np.ndarray | None = None) -> dict:
+    """`fields` of one shard (all rows, or the increasing row indices `rows`) as numpy arrays;
+    a damaged or foreign file raises DatasetError naming it."""
+    try:
+        with h5py.File(path, "r") as shard:
+            require_fields(shard, path, fields)
+            return {name: shard[name][()] if rows is None else shard[name][rows] for name in fields}
+    except OSError:
+        raise DatasetError(f"{path}: not a readable HDF5 shard; rebuild the dataset.") from None
+
+
+def listed_rows(folder: str | Path, manifest: dict) -> dict[Path, int | None]:
+    """Each shard file the manifest lists -> the rows it lists for it (None: no count)."""
+    return {Path(folder) / entry["file"]: entry.get("rows") for entry in manifest.get("shards", [])}
+
+
+def rows_mismatch(path: Path, rows: int, listed: dict[Path, int | None]) -> str | None:
+    """None when the shard at `path`, holding `rows` rows, has the count `listed`
+    (`listed_rows`) gives it, or none; else the words saying both counts (no full stop), for a
+    warning or a DatasetError."""
+    expected = listed.get(path)
+    if expected is None or expected == rows:
+        return None
+    return f"{path}: holds {rows} rows but the manifest lists {expected}"

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from train_fixtures import make_rows, write_shards
 
-from datagen.inspect import dataset_stats
+from datagen.stats import dataset_stats
 from datagen.schema import ADDED_IN, FIELDS, SCHEMA_VERSION, fields_of
 from datagen.shards import DatasetError, read_manifest
 

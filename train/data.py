@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from datagen.schema import MANIFEST_NAME
-from datagen.shards import DatasetError, iter_shards, read_manifest, shard_files
+from datagen.shards import DatasetError, iter_shards, read_manifest, require_fields, shard_files
 
 DEXNET_LABEL_THRESHOLD = 0.002  # docs/references.md: robust epsilon > 0.002 is positive
 DEXNET_METADATA = "metadata.json"  # written by `datagen export`; its label_threshold wins
@@ -186,9 +186,7 @@ def _check_shard(shard: Path, out_size: int) -> int:
     names = (*_READ_FIELDS, *SPLIT_ID_FIELDS.values())
     try:
         with h5py.File(shard, "r") as handle:
-            missing = [n for n in names if n not in handle]
-            if missing:
-                raise DatasetError(f"{shard}: missing fields {missing}; rebuild the dataset.")
+            require_fields(handle, shard, names)
             n = handle["label"].shape[0]
             shape = handle["depth_ims"].shape
             if shape[1:] != (out_size, out_size):

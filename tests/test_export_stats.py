@@ -10,7 +10,8 @@ import pytest
 
 from datagen.atomic import write_json_atomic
 from datagen.export import EXPORT_FIELDS, export_dexnet
-from datagen.inspect import dataset_stats, format_stats, show_montage
+from datagen.montage import show_montage
+from datagen.stats import dataset_stats, format_stats
 from datagen.schema import FIELDS, empty_rows
 from datagen.seeding import derive_id
 from datagen.shards import DatasetError, write_shard
