@@ -115,11 +115,10 @@ def _overrides(args) -> dict:
 
 def _check_positive(name: str, value: int | None) -> None:
     """For flags that are not config values (config values are checked by config.validate)."""
-    from .config import integer_at_least, refused
+    from .config import check_value, integer_at_least
 
-    test, valid = integer_at_least(1)
-    if value is not None and not test(value):
-        raise refused([(name, value)], f"give {valid}")
+    if value is not None:
+        check_value(name, value, integer_at_least(1))
 
 
 def _parse_part(text: str | None) -> tuple[int, int] | None:

@@ -224,14 +224,20 @@ def lookup(config: Any, key: str) -> Any:
     return value
 
 
+def check_value(key: str, value: Any, rule: Rule, flags: Mapping[str, str] | None = None) -> None:
+    """Raise the `refused` error of `key` if `value` fails `rule`. `key` may be a flag that sets
+    no config key (`--workers`), which is then named alone."""
+    test, valid = rule
+    if not test(value):
+        raise refused([(key, value)], f"give {valid() if callable(valid) else valid}", flags)
+
+
 def check_rules(config: Any, rules: Mapping[str, Rule], flags: Mapping[str, str] | None = None,
                 ordered: Sequence[tuple[str, str, bool]] = ()) -> None:
     """Raise the `refused` error of the first key whose value fails its rule, then of the first
     (smaller key, larger key, strictly) pair of `ordered` out of order."""
-    for key, (test, valid) in rules.items():
-        value = lookup(config, key)
-        if not test(value):
-            raise refused([(key, value)], f"give {valid() if callable(valid) else valid}", flags)
+    for key, rule in rules.items():
+        check_value(key, lookup(config, key), rule, flags)
     for low, high, strict in ordered:
         a, b = lookup(config, low), lookup(config, high)
         if a > b or (strict and a == b):

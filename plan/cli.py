@@ -9,7 +9,7 @@ import json
 import sys
 from pathlib import Path
 
-from datagen.config import ConfigError, integer_at_least, refused
+from datagen.config import ConfigError, check_value, integer_at_least
 from datagen.shards import DatasetError
 from plan.images import InputError
 from plan.policy import POLICIES
@@ -142,12 +142,10 @@ def _scene(args: argparse.Namespace) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     from plan.config import load_eval_config
-    from plan.evaluate import EvalError, evaluate_policies, parse_policies
+    from plan.evaluate import evaluate_policies, parse_policies
     from plan.model import load_planning_model
 
-    test, valid = integer_at_least(1)
-    if not test(args.trials):
-        raise refused([("--trials", args.trials)], f"give {valid}")
+    check_value("--trials", args.trials, integer_at_least(1))
     overrides = {k: getattr(args, k) for k in ("seed", "quality_samples")
                  if getattr(args, k) is not None}
     config = load_eval_config(args.config, overrides)

@@ -189,3 +189,18 @@ def test_the_three_clis_print_a_refused_value_with_one_prefix(prog, tmp_path, ca
     assert main([*argv, "--config", str(config)]) == 2
     assert capsys.readouterr().err.strip() == expected
     assert not out.exists()
+
+
+def test_a_flag_that_sets_no_key_is_refused_in_the_grammar(tmp_path, capsys):
+    from datagen.cli import main as datagen_main
+    from plan.cli import main as plan_main
+
+    capsys.readouterr()
+    assert datagen_main(["build", "--meshes", str(tmp_path), "--out", str(tmp_path / "out"),
+                         "--workers", "0"]) == 2
+    assert capsys.readouterr().err.strip() == \
+        "datagen build: --workers is 0: give an integer of at least 1."
+    assert plan_main(["eval", "--model", str(tmp_path), "--meshes", str(tmp_path), "--trials", "0",
+                      "--out", str(tmp_path / "eval")]) == 2
+    assert capsys.readouterr().err.strip() == \
+        "plan eval: --trials is 0: give an integer of at least 1."
