@@ -194,7 +194,7 @@ class ConfigError(ValueError):
 
 # ---- one grammar for every refused config value, of datagen, train and plan alike:
 #   <key> (<flag>) is <value>: give <a valid value>.
-#   <key> (<flag>) is <value> and <key> is <value>: [<why>; ]<what to give>.
+#   <key> (<flag>) is <value>[ and <key> is <value>...]: [<why>; ]<what to give or drop>.
 # The flag is named only where a flag sets the key. A package states its checks as a table of
 # rules (`RULES` below, train/config.py, plan/config.py) applied by `check_rules`; a check of
 # several keys together raises `refused` itself.
