@@ -456,4 +456,4 @@ def validate(config: BuildConfig) -> BuildConfig:
 def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> BuildConfig:
     """Defaults, then the YAML file at `path` (if any), then `overrides` (nested dict), checked
     by `validate`."""
-    return validate(load_yaml_config(BuildConfig(), path, overrides))
+    return validate(load_yaml_config(BuildConfig(), path, overrides, FLAGS))
