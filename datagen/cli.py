@@ -124,10 +124,10 @@ def _overrides(args) -> dict:
 
 def _check_positive(name: str, value: int | None) -> None:
     """For flags that are not config values (config values are checked by config.validate)."""
-    from .config import ConfigError
+    from .config import check_value, integer_at_least
 
-    if value is not None and value < 1:
-        raise ConfigError(f"{name} {value}: give a positive number.")
+    if value is not None:
+        check_value(name, value, integer_at_least(1))
 
 
 def _parse_part(text: str | None) -> tuple[int, int] | None:
@@ -206,7 +206,7 @@ def _merge(args) -> int:
 
 
 def _stats(args) -> int:
-    from .inspect import dataset_stats, format_stats
+    from .stats import dataset_stats, format_stats
 
     stats = dataset_stats(args.dataset)
     print(json.dumps(stats, indent=2) if args.json else format_stats(stats))
@@ -222,7 +222,7 @@ def _verify(args) -> int:
 
 
 def _show(args) -> int:
-    from .inspect import show_montage
+    from .montage import show_montage
 
     _check_positive("-n", args.n)
     show_montage(args.dataset, args.out, n=args.n, seed=args.seed)

@@ -1,5 +1,6 @@
-"""Command line: `plan grasp` (one depth image in, one grasp out) and `plan eval` (success in
-simulation on held-out meshes). docs/planning.md describes every flag."""
+"""Command line: `plan grasp` (one depth image in, one grasp out), `plan scene` (a mesh rendered
+on the table as a depth image, with its intrinsics and mask, to plan on) and `plan eval` (success
+in simulation on held-out meshes). docs/planning.md describes every flag."""
 
 from __future__ import annotations
 
@@ -8,10 +9,11 @@ import json
 import sys
 from pathlib import Path
 
-from datagen.config import ConfigError
-from plan.config import POLICIES
-from plan.images import InputError
+from datagen.config import ConfigError, check_value, integer_at_least
 from datagen.shards import DatasetError
+from plan.images import InputError
+from plan.policy import POLICIES
+from train.config import DEVICES
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -24,12 +26,13 @@ def _parser() -> argparse.ArgumentParser:
     for name in ("fx", "fy", "cx", "cy"):
         g.add_argument(f"--{name}", type=float, help="intrinsics in pixels instead of --intr")
     g.add_argument("--segmask", help="binary PNG or .npy: sample grasps only on nonzero pixels")
-    g.add_argument("--policy", choices=POLICIES, help="default: cem (Dex-Net 2.0)")
+    g.add_argument("--policy", choices=tuple(POLICIES), help="default: cem (Dex-Net 2.0)")
     g.add_argument("--config", help="YAML file of plan config keys (plan/config.py PlanConfig)")
     g.add_argument("--seed", type=int)
     g.add_argument("--out", help="PNG to draw the grasp on the depth image")
     g.add_argument("--json", action="store_true", help="print the grasp as JSON")
-    g.add_argument("--device", choices=("auto", "cpu", "cuda"), default="cpu")
+    g.add_argument("--device", choices=DEVICES, default="auto",
+                   help="auto (cuda if available, as train) | cpu | cuda")
     s = sub.add_parser("scene", help="render a mesh on the table as a depth image to plan on")
     s.add_argument("--mesh", required=True, help="mesh file (any format datagen reads)")
     s.add_argument("--out", required=True, help="folder for depth.npy, depth.png, camera.intr, "
@@ -40,14 +43,16 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--meshes", required=True, help="folder of meshes the model never saw")
     e.add_argument("--trials", type=int, required=True, help="trials (object t mod n each)")
     e.add_argument("--policy", default="cem,rank,random,oracle",
-                   help="comma list of cem, rank, rankN (N candidates), random, oracle")
+                   help=f"comma list of {', '.join(POLICIES)}, rankN (rank of N candidates), "
+                   "oracle")
     e.add_argument("--out", required=True, help="folder for eval.json, trials.jsonl, grid.png")
     e.add_argument("--config", help="YAML file of plan eval keys (plan/config.py EvalConfig)")
     e.add_argument("--seed", type=int)
     e.add_argument("--quality-samples", dest="quality_samples", type=int,
                    help="perturbations per robust quality of a planned grasp (default 100)")
     e.add_argument("--json", action="store_true", help="print the report as JSON")
-    e.add_argument("--device", choices=("auto", "cpu", "cuda"), default="cpu")
+    e.add_argument("--device", choices=DEVICES, default="auto",
+                   help="auto (cuda if available, as train) | cpu | cuda")
     return parser
 
 
@@ -59,6 +64,8 @@ def _grasp(args: argparse.Namespace) -> int:
     from plan.model import load_planning_model
     from plan.policy import plan_grasp
 
+    if args.out and Path(args.out).is_dir():
+        raise InputError(f"--out {args.out}: is a folder; give the path of a PNG file to write.")
     overrides = {k: getattr(args, k) for k in ("policy", "seed") if getattr(args, k) is not None}
     config = load_plan_config(args.config, overrides)
     depth = read_depth(args.depth)
@@ -74,12 +81,13 @@ def _grasp(args: argparse.Namespace) -> int:
         from plan.draw import save_grasp_picture
 
         q = "" if plan.quality is None else f", predicted quality {plan.quality:.3f}"
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         save_grasp_picture(args.out, depth, intr, plan.grasps(), model.max_width,
                            f"{plan.policy}: depth {plan.depth:.3f} m{q}")
     if args.json:
         print(json.dumps(plan.to_dict(), indent=2))
     else:
-        q = "n/a (random)" if plan.quality is None else f"{plan.quality:.3f}"
+        q = f"n/a ({plan.policy})" if plan.quality is None else f"{plan.quality:.3f}"
         print(f"policy {plan.policy}: centre (row {plan.center[0]:.1f}, col {plan.center[1]:.1f}) px, "
               f"angle {np.degrees(plan.angle):.1f} deg, depth {plan.depth:.4f} m, "
               f"width {plan.width_px:.1f} px ({plan.width_m:.3f} m)")
@@ -134,11 +142,10 @@ def _scene(args: argparse.Namespace) -> int:
 
 def _eval(args: argparse.Namespace) -> int:
     from plan.config import load_eval_config
-    from plan.evaluate import EvalError, evaluate_policies, parse_policies
+    from plan.evaluate import evaluate_policies, parse_policies
     from plan.model import load_planning_model
 
-    if args.trials < 1:
-        raise EvalError(f"--trials {args.trials}: give at least 1.")
+    check_value("--trials", args.trials, integer_at_least(1))
     overrides = {k: getattr(args, k) for k in ("seed", "quality_samples")
                  if getattr(args, k) is not None}
     config = load_eval_config(args.config, overrides)
@@ -167,7 +174,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return {"grasp": _grasp, "scene": _scene, "eval": _eval}[args.command](args)
-    except (InputError, ConfigError, DatasetError, EvalError, NoGraspFound, FileNotFoundError) as exc:
+    except (InputError, ConfigError, DatasetError, EvalError, NoGraspFound) as exc:
+        # Only the project's own errors carry a sentence for the user; anything else is a bug
+        # and keeps its traceback.
         print(f"plan {args.command}: {exc}", file=sys.stderr)
         return 2
 

@@ -160,3 +160,62 @@ def test_policy_names_and_wilson():
     low, high = wilson_interval(8, 10)  # textbook value: 0.490 to 0.943
     assert np.allclose([low, high], [0.4902, 0.9433], atol=1e-3)
     assert wilson_interval(0, 10)[0] == 0.0
+
+
+def test_a_policy_added_to_the_registry_is_planned_and_evaluated(run, scene, meshes, tmp_path,
+                                                                  capsys, monkeypatch):
+    """One function and one line in POLICIES: `plan grasp --policy` and `plan eval --policy`
+    take the new name with no other edit."""
+    from plan.policy import POLICIES, Choice, Policy
+
+    seen = []
+
+    def first_candidate(candidates, score, config, rng):
+        seen.append(candidates.grasps)
+        return Choice(candidates.grasps.subset([0]), None, 0)
+
+    monkeypatch.setitem(POLICIES, "first", Policy(first_candidate))
+    assert plan_main(["grasp", "--model", str(run), "--depth", str(scene / "depth.npy"),
+                      "--intr", str(scene / "camera.intr"), "--policy", "first", "--json"]) == 0
+    plan = json.loads(capsys.readouterr().out)
+    assert plan["policy"] == "first" and plan["quality"] is None and plan["evaluations"] == 0
+    assert plan["candidates"] == len(seen[0])
+    assert [plan["center_px"]["row"], plan["center_px"]["col"]] == seen[0].centers[0].tolist()
+    out = tmp_path / "eval"
+    assert plan_main(["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "1",
+                      "--policy", "first,random", "--out", str(out), "--quality-samples", "5",
+                      "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)["policies"]
+    assert report["first"]["trials"] == 1 and report["first"]["mean_network_evaluations"] == 0
+    record = json.loads((out / "trials.jsonl").read_text().splitlines()[0])
+    assert record["policy"] == "first" and record["center"] == seen[-1].centers[0].tolist()
+
+
+def test_missing_files_are_the_projects_errors(run, scene, meshes, tmp_path, capsys):
+    """plan's main catches only graspforge's errors: every missing file is one of them, with one
+    sentence naming the flag (a builtin FileNotFoundError would be a traceback)."""
+    missing = str(tmp_path / "missing")
+    depth, intr = str(scene / "depth.npy"), str(scene / "camera.intr")
+    grasp = ["grasp", "--model", str(run), "--depth", depth, "--intr", intr]
+    cases = [
+        (["grasp", "--model", missing, "--depth", depth, "--intr", intr], f"--model {missing}"),
+        (["grasp", "--model", str(run), "--depth", missing, "--intr", intr], f"--depth {missing}"),
+        (["grasp", "--model", str(run), "--depth", depth, "--intr", missing], f"--intr {missing}"),
+        ([*grasp, "--segmask", missing], f"--segmask {missing}"),
+        ([*grasp, "--config", missing], f"--config {missing}"),
+        (["scene", "--mesh", missing, "--out", str(tmp_path / "scene")], f"--mesh {missing}"),
+        (["eval", "--model", str(run), "--meshes", missing, "--trials", "1",
+          "--out", str(tmp_path / "eval")], f"--meshes {missing}"),
+        (["eval", "--model", missing, "--meshes", str(meshes), "--trials", "1",
+          "--out", str(tmp_path / "eval")], f"--model {missing}"),
+    ]
+    for argv, names in cases:
+        capsys.readouterr()
+        assert plan_main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"plan {argv[0]}: {names}") and "\n" not in err, err
+        assert "Traceback" not in err and ("no such" in err or "no best.pt" in err), err
+    # a picture into a folder that does not exist yet: the folder is made
+    picture = tmp_path / "new" / "grasp.png"
+    assert plan_main([*grasp, "--policy", "random", "--out", str(picture)]) == 0
+    assert picture.stat().st_size > 10_000
