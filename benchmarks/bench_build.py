@@ -8,7 +8,10 @@ that a growing dataset can be seen to keep memory flat.
 
     python benchmarks/bench_build.py [--objects 12] [--workers 2] [--images-per-pose 50]
         [--config FILE.yaml] [--executor local|ray] [--ray-nodes 2 | --address HOST:PORT]
-        [--worker-sessions]
+        [--worker-sessions] [--vs-fixed]
+
+With `--vs-fixed` the same build runs again with fixed-25 labels (Dex-Net's) and the ratio of
+the two wall times is printed: measured in one run, it holds on any machine.
 
 With `--executor ray` the objects run as Ray tasks: on the cluster at `--address`, or on
 `--ray-nodes` one-CPU Ray nodes started on this machine for the run (the default, 2 nodes).
@@ -50,6 +53,8 @@ def main() -> None:
     parser.add_argument("--address", help="with --executor ray: an existing Ray cluster")
     parser.add_argument("--ray-nodes", type=int, default=2,
                         help="with --executor ray and no --address: one-CPU nodes to start here")
+    parser.add_argument("--vs-fixed", action="store_true",
+                        help="then the same build with fixed-25 labels, and the wall-time ratio")
     parser.add_argument("--worker-sessions", action="store_true",
                         help="start each local worker in a session of its own, as Ray's are")
     args = parser.parse_args()
@@ -117,10 +122,20 @@ class _PeakRSS:
 
 
 def run(args, address: str | None = None, ray_workers: _PeakRSS | None = None) -> None:
+    overrides = {"max_objects": args.objects, "render": {"images_per_pose": args.images_per_pose}}
+    wall = build_once(args, load_config(args.config, overrides), address, ray_workers, args.keep)
+    if args.vs_fixed:
+        print("\nthe same build with fixed-25 labels (quality.sampling fixed, 25 samples, "
+              "grip_draws 1):")
+        fixed = {**overrides, "quality": {"sampling": "fixed", "num_samples": 25, "grip_draws": 1}}
+        fixed_wall = build_once(args, load_config(args.config, fixed), address, ray_workers,
+                                args.keep and f"{args.keep}-fixed25")
+        print(f"\nwall time against fixed-25 labels: {wall / fixed_wall:.2f}x (goal <= 1.3x)")
 
-    config = load_config(args.config, {"max_objects": args.objects,
-                                       "render": {"images_per_pose": args.images_per_pose}})
-    out = Path(args.keep) if args.keep else Path(tempfile.mkdtemp()) / "data"
+
+def build_once(args, config, address, ray_workers, keep: str | None) -> float:
+    """One build with `config`, its figures printed; returns its wall seconds."""
+    out = Path(keep) if keep else Path(tempfile.mkdtemp()) / "data"
     start = time.perf_counter()
     manifest = build_dataset(args.meshes, out, config, progress=False,
                              workers=None if address else args.workers,
@@ -155,8 +170,9 @@ def run(args, address: str | None = None, ray_workers: _PeakRSS | None = None) -
         print(f"  {stage:<10} {seconds:8.2f} s  {100 * seconds / cpu:5.1f}%")
     print(f"peak RSS: main {main_rss:.0f} MiB, largest "
           f"{'Ray worker' if ray_workers is not None else 'worker'} {worker_rss:.0f} MiB")
-    if not args.keep:
+    if not keep:
         shutil.rmtree(out.parent, ignore_errors=True)
+    return wall
 
 
 if __name__ == "__main__":

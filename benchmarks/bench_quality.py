@@ -33,6 +33,7 @@ from datagen.quality import (  # noqa: E402
     ferrari_canny_l1,
     grasp_wrenches,
     robust_quality,
+    ContactModel,
     sample_perturbations,
 )
 from datagen.raycast import MeshRaycaster, jaw_contacts  # noqa: E402
@@ -104,7 +105,7 @@ def main() -> None:
         s_centers, s_axes, friction = draws.centers, draws.axes, draws.friction
         contacts, normals, found = jaw_contacts(caster, s_centers.reshape(-1, 3), s_axes.reshape(-1, 3), width)
         wrenches, grips = grasp_wrenches(contacts[found], normals[found], com, friction.reshape(-1)[found],
-                                         q.num_cone_faces, q.torque_scaling, q.soft_fingers, radius,
+                                         ContactModel.of(q, radius),
                                          pyramid_angle=None if draws.pyramid_angle is None
                                          else draws.pyramid_angle.reshape(-1, 2)[found])
         points = np.ascontiguousarray(wrenches.transpose(0, 2, 1))

@@ -33,6 +33,12 @@ def _camera_points(points_table: np.ndarray, camera_pose: np.ndarray) -> np.ndar
     return (points - camera_pose[:3, 3]) @ camera_pose[:3, :3]
 
 
+def crop_reach(crop_size: int) -> float:
+    """Pixels (per axis) from a grasp's projected centre within which `crop_grasps` reads the
+    image: half the crop's diagonal, plus the bilinear neighbour and a pixel of margin."""
+    return float(np.ceil(crop_size / 2 * np.sqrt(2.0))) + 2.0
+
+
 def crop_grasps(
     depth: np.ndarray,
     intrinsics: np.ndarray,

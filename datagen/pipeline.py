@@ -135,7 +135,7 @@ def _object_rows(path: Path, config: BuildConfig, summary: ObjectSummary) -> dic
         if len(labelled):
             streams = [stage_rng(seed, oid, f"quality/{key}") for key in grasps.keys[labelled]]
             labels = robust_labels(caster, grasps.centers[labelled], grasps.axes[labelled],
-                                   *physics, streams)
+                                   *physics, streams, quality=quality[labelled])
             robust[labelled], samples[labelled] = labels.robust, labels.samples
             std_err[labelled] = labels.std_err
 
@@ -160,8 +160,8 @@ def _rendered_rows(obj, caster, grasps, transforms: np.ndarray, checks: list, *,
     labels (robust 0 where it collides in every pose). Render and crop seconds are added to
     `times`. Empty when no grasp is aligned in any pose.
     """
-    from .crops import crop_grasps
-    from .render import render_depth_batch, sample_cameras
+    from .crops import crop_grasps, crop_reach, project
+    from .render import render_depth_batch, sample_cameras, window_mask
 
     oid, seed = obj.object_id, config.seed
     grasp_ids = np.array([derive_id("grasp", oid, int(key)) for key in grasps.keys], dtype=np.int64)
@@ -190,9 +190,14 @@ def _rendered_rows(obj, caster, grasps, transforms: np.ndarray, checks: list, *,
         for batch in range(0, render.images_per_pose, RENDER_BATCH):
             views = range(batch, min(batch + RENDER_BATCH, render.images_per_pose))
             with timed("render", times):
+                # Only the pixels the crops read (most of an image is table no crop reaches);
+                # they have the values a whole-image render gives them.
+                windows = [window_mask(np.stack(project(centers, cam_poses[v], intrinsics[v])[:2],
+                                                axis=1), crop_reach(crops.crop_size),
+                                       render.height, render.width) for v in views]
                 depths = render_depth_batch(caster, T_pose, cam_poses[views.start:views.stop],
                                             intrinsics[views.start:views.stop], render.height,
-                                            render.width, bounds=obj.mesh.bounds)
+                                            render.width, bounds=obj.mesh.bounds, windows=windows)
             for view, depth in zip(views, depths):
                 with timed("crops", times):
                     images, grasp_depth, hand_pose = crop_grasps(

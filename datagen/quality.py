@@ -32,6 +32,22 @@ QHULL_ROBUST = "Qt Qx Q12"
 INSIDE_TOL = 1e-9
 
 
+@dataclass(frozen=True)
+class ContactModel:
+    """How two jaw contacts turn into wrench columns (Dex-Net's defaults, docs/references.md)."""
+
+    num_cone_faces: int = 8  # friction-pyramid edges per contact
+    torque_scaling: float = 1000.0  # metres -> wrench units
+    soft_fingers: bool = True  # add the two torsion columns of a soft contact patch
+    finger_radius: float = 0.01  # metres, soft-finger contact patch radius
+
+    @classmethod
+    def of(cls, config: QualityConfig, finger_radius: float) -> "ContactModel":
+        """The contact model of a quality config and a gripper's finger radius."""
+        return cls(config.num_cone_faces, config.torque_scaling, config.soft_fingers,
+                   finger_radius)
+
+
 def tangent_basis(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """An orthonormal tangent pair for each unit normal (Duff et al. 2017, branch-free).
 
@@ -53,10 +69,7 @@ def grasp_wrenches(
     normals_in: np.ndarray,
     center_of_mass: np.ndarray,
     friction_coef,
-    num_cone_faces: int = 8,
-    torque_scaling: float = 1000.0,
-    soft_fingers: bool = True,
-    finger_radius: float = 0.01,
+    model: ContactModel = ContactModel(),
     pyramid_angle: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Wrench columns of m two-jaw grasps, fully vectorised.
@@ -64,10 +77,11 @@ def grasp_wrenches(
     contacts : (m, 2, 3) metres; normals_in : (m, 2, 3) unit inward surface normals;
     center_of_mass : (3,) metres; friction_coef : (m,) or scalar.
     The closing direction of contact 0 is unit(c1 - c0), of contact 1 unit(c0 - c1).
-    Per contact, num_cone_faces pyramid edges f = s (n + mu (cos t_j t1 + sin t_j t2)) with
-    s = max(closing . n, 0) give columns [f; torque_scaling (p - com) x f]; soft fingers add
-    [0; +-pi r^2 mu s n torque_scaling]. pyramid_angle : (m, 2) radians added to every t_j of
-    each contact (the pyramid's free rotation about n; None: 0, one fixed frame).
+    Per contact, model.num_cone_faces pyramid edges f = s (n + mu (cos t_j t1 + sin t_j t2))
+    with s = max(closing . n, 0) give columns [f; torque_scaling (p - com) x f]; soft fingers
+    add [0; +-pi r^2 mu s n torque_scaling] (r: model.finger_radius). pyramid_angle : (m, 2)
+    radians added to every t_j of each contact (the pyramid's free rotation about n; None: 0,
+    one fixed frame).
     Returns wrenches : (m, 6, 2 * num_cone_faces (+ 4 with soft fingers)) in N and
     torque_scaling * N m, and grips : (m,) bool, False where a contact slips (closing direction
     outside its friction cone, angle to n > atan(mu)) or the contacts coincide; those rows'
@@ -78,6 +92,7 @@ def grasp_wrenches(
     m = len(contacts)
     mu = np.broadcast_to(np.asarray(friction_coef, dtype=np.float64), (m,))
     com = np.asarray(center_of_mass, dtype=np.float64).reshape(3)
+    num_cone_faces, torque_scaling = model.num_cone_faces, model.torque_scaling
 
     chord = contacts[:, 1] - contacts[:, 0]
     length = np.linalg.norm(chord, axis=1)
@@ -104,8 +119,8 @@ def grasp_wrenches(
     arms = (contacts - com)[:, :, None, :]
     torques = torque_scaling * np.cross(np.broadcast_to(arms, forces.shape), forces)
     columns = np.concatenate([forces, torques], axis=-1).reshape(m, 2 * num_cone_faces, 6)
-    if soft_fingers:
-        torsion = (np.pi * finger_radius**2 * torque_scaling) * (mu[:, None] * s)
+    if model.soft_fingers:
+        torsion = (np.pi * model.finger_radius**2 * torque_scaling) * (mu[:, None] * s)
         spin = torsion[:, :, None, None] * normals_in[:, :, None, :] * np.array([1.0, -1.0])[
             None, None, :, None
         ]  # (m, 2, 2, 3)
@@ -138,10 +153,7 @@ def ferrari_canny_l1_batch(
     normals_in: np.ndarray,
     center_of_mass: np.ndarray,
     friction_coef,
-    num_cone_faces: int = 8,
-    torque_scaling: float = 1000.0,
-    soft_fingers: bool = True,
-    finger_radius: float = 0.01,
+    model: ContactModel = ContactModel(),
     pyramid_angle: np.ndarray | None = None,
 ) -> np.ndarray:
     """Ferrari-Canny L1 epsilon of m grasps: (m,) float64, 0 where a contact slips.
@@ -149,17 +161,8 @@ def ferrari_canny_l1_batch(
     Arguments as `grasp_wrenches`. Wrenches are built for all rows at once; then one convex
     hull per gripping row (`hull_epsilon`).
     """
-    wrenches, grips = grasp_wrenches(
-        contacts,
-        normals_in,
-        center_of_mass,
-        friction_coef,
-        num_cone_faces=num_cone_faces,
-        torque_scaling=torque_scaling,
-        soft_fingers=soft_fingers,
-        finger_radius=finger_radius,
-        pyramid_angle=pyramid_angle,
-    )
+    wrenches, grips = grasp_wrenches(contacts, normals_in, center_of_mass, friction_coef, model,
+                                     pyramid_angle)
     epsilon = np.zeros(len(wrenches))
     epsilon[grips] = hull_epsilons(wrenches[grips])
     return epsilon
@@ -176,24 +179,11 @@ def ferrari_canny_l1(
     normals_in: np.ndarray,
     center_of_mass: np.ndarray,
     friction_coef: float,
-    num_cone_faces: int = 8,
-    torque_scaling: float = 1000.0,
-    soft_fingers: bool = True,
-    finger_radius: float = 0.01,
+    model: ContactModel = ContactModel(),
 ) -> float:
     """Ferrari-Canny L1 epsilon of one grasp; contacts, normals_in (2, 3). See the batch form."""
-    return float(
-        ferrari_canny_l1_batch(
-            np.asarray(contacts)[None],
-            np.asarray(normals_in)[None],
-            center_of_mass,
-            friction_coef,
-            num_cone_faces=num_cone_faces,
-            torque_scaling=torque_scaling,
-            soft_fingers=soft_fingers,
-            finger_radius=finger_radius,
-        )[0]
-    )
+    return float(ferrari_canny_l1_batch(np.asarray(contacts)[None], np.asarray(normals_in)[None],
+                                        center_of_mass, friction_coef, model)[0])
 
 
 def rotation_minus_identity(rotvecs: np.ndarray) -> np.ndarray:
@@ -364,8 +354,7 @@ def _epsilons_and_grips(caster, centers, axes, friction, center_of_mass, config,
     rows = np.flatnonzero(found)
     wrenches, grips_found = grasp_wrenches(
         contacts[rows], normals_in[rows], center_of_mass, friction[rows],
-        num_cone_faces=config.num_cone_faces, torque_scaling=config.torque_scaling,
-        soft_fingers=config.soft_fingers, finger_radius=finger_radius,
+        ContactModel.of(config, finger_radius),
         pyramid_angle=None if pyramid_angle is None else pyramid_angle.reshape(-1, 2)[rows],
     )
     grips = np.zeros(m, dtype=bool)
@@ -414,6 +403,7 @@ def robust_labels(
     max_width: float,
     finger_radius: float,
     rng,
+    quality: np.ndarray | None = None,
 ) -> RobustLabels:
     """Robust and nominal Ferrari-Canny epsilon of n parallel-jaw grasps on one object.
 
@@ -436,12 +426,15 @@ def robust_labels(
     stopping round and its label depend on it alone: not on which other grasps are labelled in
     the same call, nor on when they stop. A grasp's first round equals fixed sampling with as
     many samples. `samples` counts evaluated samples. The same streams give the same labels.
+    quality : (n,) the grasps' nominal epsilon if the caller has it (`grasp_epsilons`), so it is
+    not computed twice; else computed here.
     """
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
     axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
     n = len(centers)
     physics = (center_of_mass, config, max_width, finger_radius)
-    quality = grasp_epsilons(caster, centers, axes, config.friction_coef, *physics)
+    if quality is None:
+        quality = grasp_epsilons(caster, centers, axes, config.friction_coef, *physics)
     sequential = config.sampling == "sequential"
     round_size = config.min_samples if sequential else config.num_samples
     limit = config.max_samples if sequential else config.num_samples

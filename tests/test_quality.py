@@ -13,6 +13,7 @@ from scipy.spatial import ConvexHull, QhullError
 from datagen.config import QualityConfig
 from datagen.quality import (
     QHULL_FAST,
+    ContactModel,
     ferrari_canny_l1,
     ferrari_canny_l1_batch,
     grasp_wrenches,
@@ -135,7 +136,8 @@ def test_matches_reference_without_soft_fingers_and_other_scalings():
         for soft in (True, False):
             expected = reference_epsilon(contacts, normals, com, mu, ts=ts, soft=soft, radius=0.02)
             got = ferrari_canny_l1(
-                contacts, normals, com, mu, torque_scaling=ts, soft_fingers=soft, finger_radius=0.02
+                contacts, normals, com, mu,
+                ContactModel(torque_scaling=ts, soft_fingers=soft, finger_radius=0.02),
             )
             assert got == pytest.approx(expected, rel=1e-6, abs=0.0)
             if not soft:
@@ -178,12 +180,12 @@ def test_cube_face_centres_closed_form(mu, radius):
     ts = 1.0 / HALF
     sigma = np.pi * radius**2 * mu * ts
     expected = (1.0 / sigma**2 + 1.0 + 2.0 / (mu * np.cos(np.pi / 8)) ** 2) ** -0.5
-    got = ferrari_canny_l1(FACE_CONTACTS, FACE_NORMALS, np.zeros(3), mu, torque_scaling=ts, finger_radius=radius)
+    got = ferrari_canny_l1(FACE_CONTACTS, FACE_NORMALS, np.zeros(3), mu, ContactModel(torque_scaling=ts, finger_radius=radius))
     assert got == pytest.approx(expected, rel=1e-9)
 
 
 def test_cube_hard_fingers_have_no_torsion_resistance():
-    assert ferrari_canny_l1(FACE_CONTACTS, FACE_NORMALS, np.zeros(3), 0.5, soft_fingers=False) == 0.0
+    assert ferrari_canny_l1(FACE_CONTACTS, FACE_NORMALS, np.zeros(3), 0.5, ContactModel(soft_fingers=False)) == 0.0
 
 
 def test_outside_friction_cone_scores_zero():

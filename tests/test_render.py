@@ -149,3 +149,36 @@ def test_only_pixels_near_the_object_are_cast():
     assert len(cast_sizes) == 1  # one batched cast for all cameras
     object_px = (depth < table_depth(poses, intr, 600, 600) - 1e-3).sum()
     assert object_px <= cast_sizes[0] < 3 * 4000  # a few thousand rays per image, not 360,000
+
+
+def test_windowed_render_equals_the_whole_image_where_crops_read():
+    """Rendering only the crop windows gives the whole image's values there, bit for bit, and
+    crops cut from it equal crops of the whole image."""
+    from datagen.config import BuildConfig
+    from datagen.crops import crop_grasps, crop_reach, project
+    from datagen.render import window_mask
+
+    config = BuildConfig().render
+    duck = trimesh.load("meshes/duck.obj", force="mesh")
+    duck.apply_translation(-duck.bounds.mean(axis=0))
+    duck.apply_scale(0.04 / duck.extents.min())
+    T = resting(duck, 0.03, -0.05, np.eye(3))
+    poses, intr, _ = sample_cameras(np.random.default_rng(5), 6, config)
+    caster = MeshRaycaster.from_trimesh(duck)
+    rng = np.random.default_rng(6)
+    # Grasp centres on and around the object, one far outside every image.
+    centers = (duck.vertices[rng.choice(len(duck.vertices), 12)] @ T[:3, :3].T + T[:3, 3])
+    centers = np.vstack([centers, [[2.0, 0.0, 0.02]]])
+    axes = rng.normal(size=(len(centers), 3))
+    whole = render_depth_batch(caster, T, poses, intr, 600, 600, bounds=duck.bounds)
+    windows = [window_mask(np.stack(project(centers, poses[i], intr[i])[:2], axis=1),
+                           crop_reach(96), 600, 600) for i in range(len(poses))]
+    part = render_depth_batch(caster, T, poses, intr, 600, 600, bounds=duck.bounds,
+                              windows=windows)
+    for i, mask in enumerate(windows):
+        assert 0 < mask.sum() < mask.size
+        np.testing.assert_array_equal(part[i][mask], whole[i][mask])
+        assert np.all(part[i][~mask] == 0)
+        np.testing.assert_array_equal(
+            crop_grasps(part[i], intr[i], poses[i], centers, axes, 0.05, 96, 32)[0],
+            crop_grasps(whole[i], intr[i], poses[i], centers, axes, 0.05, 96, 32)[0])
