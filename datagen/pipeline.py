@@ -161,7 +161,7 @@ def _rendered_rows(obj, caster, grasps, transforms: np.ndarray, checks: list, *,
     `times`. Empty when no grasp is aligned in any pose.
     """
     from .crops import crop_grasps, crop_reach, project
-    from .render import render_depth_batch, sample_cameras, window_mask
+    from .render import crop_region, render_depth_batch, sample_cameras
 
     oid, seed = obj.object_id, config.seed
     grasp_ids = np.array([derive_id("grasp", oid, int(key)) for key in grasps.keys], dtype=np.int64)
@@ -192,12 +192,12 @@ def _rendered_rows(obj, caster, grasps, transforms: np.ndarray, checks: list, *,
             with timed("render", times):
                 # Only the pixels the crops read (most of an image is table no crop reaches);
                 # they have the values a whole-image render gives them.
-                windows = [window_mask(np.stack(project(centers, cam_poses[v], intrinsics[v])[:2],
+                regions = [crop_region(np.stack(project(centers, cam_poses[v], intrinsics[v])[:2],
                                                 axis=1), crop_reach(crops.crop_size),
                                        render.height, render.width) for v in views]
                 depths = render_depth_batch(caster, T_pose, cam_poses[views.start:views.stop],
                                             intrinsics[views.start:views.stop], render.height,
-                                            render.width, bounds=obj.mesh.bounds, windows=windows)
+                                            render.width, bounds=obj.mesh.bounds, regions=regions)
             for view, depth in zip(views, depths):
                 with timed("crops", times):
                     images, grasp_depth, hand_pose = crop_grasps(

@@ -98,46 +98,50 @@ def _bbox_pixels(bounds, T_obj_cam, intrinsics, height, width):
     return r0, r1, c0, c1
 
 
-def window_mask(centers: np.ndarray, radius: float, height: int, width: int) -> np.ndarray:
-    """(height, width) bool: the pixels within `radius` (per axis) of any of the (k, 2) (row,
-    col) centres, and at least the two nearest rows and columns inside the image for a centre
-    outside it, which is what a bilinear read clamped to the image touches there."""
-    mask = np.zeros((height, width), dtype=bool)
-    for row, col in np.asarray(centers, dtype=np.float64).reshape(-1, 2):
-        r0 = int(np.clip(np.floor(row - radius), 0, max(height - 2, 0)))
-        r1 = int(np.clip(np.ceil(row + radius), min(1, height - 1), height - 1))
-        c0 = int(np.clip(np.floor(col - radius), 0, max(width - 2, 0)))
-        c1 = int(np.clip(np.ceil(col + radius), min(1, width - 1), width - 1))
-        mask[r0:r1 + 1, c0:c1 + 1] = True
-    return mask
+def crop_region(centers: np.ndarray, radius: float, height: int, width: int):
+    """(r0, r1, c0, c1), inclusive: the smallest pixel rectangle holding every pixel within
+    `radius` (per axis) of the (k, 2) (row, col) centres, and for a centre outside the image the
+    two nearest rows or columns inside it, which is what a bilinear read clamped to the image
+    touches there. None for no centres."""
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
+    if len(centers) == 0:
+        return None
+    rows, cols = centers[:, 0], centers[:, 1]
+    r0 = int(np.clip(np.floor(rows.min() - radius), 0, max(height - 2, 0)))
+    r1 = int(np.clip(np.ceil(rows.max() + radius), min(1, height - 1), height - 1))
+    c0 = int(np.clip(np.floor(cols.min() - radius), 0, max(width - 2, 0)))
+    c1 = int(np.clip(np.ceil(cols.max() + radius), min(1, width - 1), width - 1))
+    return r0, r1, c0, c1
 
 
-def _table_depth_at(camera_pose: np.ndarray, intrinsics: np.ndarray, rows: np.ndarray,
-                    cols: np.ndarray) -> np.ndarray:
-    """`table_depth` at the pixels (rows, cols) of one camera only: the same float32 operations
-    in the same order, so the same values bit for bit."""
+def _table_block(camera_pose: np.ndarray, intrinsics: np.ndarray, r0: int, r1: int, c0: int,
+                 c1: int) -> np.ndarray:
+    """`table_depth` of one camera on the pixel rectangle rows r0..r1, cols c0..c1: the same
+    float32 operations on the same pixel indices, so the same values bit for bit."""
     fx, fy, cx, cy = (np.float32(v) for v in intrinsics)
     slope_x, slope_y, slope_z = (np.float32(v) for v in camera_pose[2, :3])
-    u = (cols.astype(np.float32) - cx) / fx * slope_x + slope_z
-    v = (rows.astype(np.float32) - cy) / fy * slope_y
+    u = (np.arange(c0, c1 + 1, dtype=np.float32) - cx) / fx * slope_x + slope_z
+    v = (np.arange(r0, r1 + 1, dtype=np.float32) - cy) / fy * slope_y
+    slope = v[:, None] + u[None, :]
     with np.errstate(divide="ignore", invalid="ignore"):
-        depth = -np.float32(camera_pose[2, 3]) / (v + u)
+        depth = np.divide(-np.float32(camera_pose[2, 3]), slope, out=slope)
     depth[~(depth > 0)] = 0.0
     return depth
 
 
-def _object_rays(T_cam_obj: np.ndarray, intrinsics: np.ndarray, rows: np.ndarray,
-                 cols: np.ndarray):
-    """Origins, directions (object frame) and length per unit of camera z of the pixels' rays,
-    element by element (no matrix product, whose kernel can change with the batch size), so a
-    pixel's ray is the same whichever other pixels are cast with it."""
+def _object_rays(T_cam_obj: np.ndarray, intrinsics: np.ndarray, r0: int, r1: int, c0: int,
+                 c1: int):
+    """Origins, directions (object frame) and length per unit of camera z of the rays of the
+    pixel rectangle, element by element (no matrix product, whose kernel can change with the
+    batch size), so a pixel's ray is the same whatever rectangle it is cast in."""
     fx, fy, cx, cy = intrinsics
-    x = (cols.astype(np.float64) - cx) / fx
-    y = (rows.astype(np.float64) - cy) / fy
+    x = ((np.arange(c0, c1 + 1, dtype=np.float64) - cx) / fx)[None, :]
+    y = ((np.arange(r0, r1 + 1, dtype=np.float64) - cy) / fy)[:, None]
     R = T_cam_obj[:3, :3]
-    directions = np.stack([x * R[j, 0] + y * R[j, 1] + R[j, 2] for j in range(3)], axis=1)
+    directions = np.stack([x * R[j, 0] + y * R[j, 1] + R[j, 2] for j in range(3)],
+                          axis=-1).reshape(-1, 3)
     origins = np.broadcast_to(T_cam_obj[:3, 3], directions.shape)
-    return origins, directions, np.sqrt(x * x + y * y + 1.0)
+    return origins, directions, np.sqrt(x * x + y * y + 1.0).reshape(-1)
 
 
 def render_depth_batch(
@@ -149,7 +153,7 @@ def render_depth_batch(
     width: int,
     *,
     bounds: np.ndarray,
-    windows: list[np.ndarray] | None = None,
+    regions: list | None = None,
 ) -> np.ndarray:
     """Depth images of one object pose from several cameras, with one batched ray cast.
 
@@ -159,10 +163,11 @@ def render_depth_batch(
     camera_poses : (n, 4, 4) camera-to-table; intrinsics : (n, 4) fx, fy, cx, cy in pixels.
     bounds : (2, 3) metres, the mesh's axis-aligned bounding box in object coordinates
         (trimesh's `mesh.bounds`); only pixels inside its projection are cast against the mesh.
-    windows : None for whole images, or per image a (height, width) bool mask (`window_mask`)
-        of the pixels to render; the others are left 0. A rendered pixel has the same value
-        either way (the table's closed form and each pixel's ray are computed element by
-        element), so crops read from the windows equal crops of the whole image.
+    regions : None for whole images, or per image a pixel rectangle (r0, r1, c0, c1)
+        (`crop_region`, None for nothing) to render; the other pixels are left 0. A rendered
+        pixel has the same value either way (the table's closed form and each pixel's ray are
+        computed element by element), so crops that read inside the rectangles equal crops of
+        the whole images.
     Returns depth : (n, height, width) float32 metres of camera-frame z = min(table, object);
     0 where a pixel sees neither.
     """
@@ -171,48 +176,47 @@ def render_depth_batch(
     T_obj_table = np.asarray(T_obj_table, dtype=np.float64)
     T_table_obj = np.linalg.inv(T_obj_table)
     n = len(camera_poses)
-    if windows is None:
+    if regions is None:
         depth = table_depth(camera_poses, intrinsics, height, width)
+        regions = [(0, height - 1, 0, width - 1)] * n
     else:
         depth = np.zeros((n, height, width), dtype=np.float32)
-        for i, mask in enumerate(windows):
-            rows, cols = np.nonzero(mask)
-            depth[i, rows, cols] = _table_depth_at(camera_poses[i], intrinsics[i], rows, cols)
+        for i, region in enumerate(regions):
+            if region is not None:
+                r0, r1, c0, c1 = region
+                depth[i, r0:r1 + 1, c0:c1 + 1] = _table_block(camera_poses[i], intrinsics[i],
+                                                              *region)
 
     origins, directions, spans, blocks = [], [], [], []
     for i in range(n):
+        if regions[i] is None:
+            continue
         T_cam_obj = T_table_obj @ camera_poses[i]  # camera frame -> object frame
         T_obj_cam = np.linalg.inv(T_cam_obj)
         r0, r1, c0, c1 = _bbox_pixels(bounds, T_obj_cam, intrinsics[i], height, width)
+        w0, w1, v0, v1 = regions[i]
+        r0, r1, c0, c1 = max(r0, w0), min(r1, w1), max(c0, v0), min(c1, v1)
         if r1 < r0 or c1 < c0:
-            continue  # the object is outside this image
-        box = np.zeros((r1 + 1 - r0, c1 + 1 - c0), dtype=bool)
-        if windows is None:
-            box[:] = True
-        else:
-            box[:] = windows[i][r0:r1 + 1, c0:c1 + 1]
-        rows, cols = np.nonzero(box)
-        if len(rows) == 0:
-            continue
-        rows, cols = rows + r0, cols + c0
-        o, d, span = _object_rays(T_cam_obj, intrinsics[i], rows, cols)
+            continue  # the object is outside this image (or the region)
+        o, d, span = _object_rays(T_cam_obj, intrinsics[i], r0, r1, c0, c1)
         origins.append(o)
         directions.append(d)
         spans.append(span)
-        blocks.append((i, rows, cols))
+        blocks.append((i, r0, r1 + 1, c0, c1 + 1))
     if not blocks:
         return depth
 
     t, _, hit = caster.cast(np.concatenate(origins), np.concatenate(directions))
     object_depth = np.where(hit, t / np.concatenate(spans), np.inf).astype(np.float32)
     start = 0
-    for i, rows, cols in blocks:
-        block = object_depth[start:start + len(rows)]
-        start += len(rows)
-        view = depth[i, rows, cols]
+    for i, r0, r1, c0, c1 in blocks:
+        size = (r1 - r0) * (c1 - c0)
+        block = object_depth[start:start + size].reshape(r1 - r0, c1 - c0)
+        start += size
+        view = depth[i, r0:r1, c0:c1]
         table = np.where(view > 0, view, np.inf)  # 0 marks "no table", not "at the camera"
         nearest = np.minimum(table, block)
-        depth[i, rows, cols] = np.where(np.isfinite(nearest), nearest, 0.0)
+        view[...] = np.where(np.isfinite(nearest), nearest, 0.0)
     return depth
 
 

@@ -151,12 +151,12 @@ def test_only_pixels_near_the_object_are_cast():
     assert object_px <= cast_sizes[0] < 3 * 4000  # a few thousand rays per image, not 360,000
 
 
-def test_windowed_render_equals_the_whole_image_where_crops_read():
-    """Rendering only the crop windows gives the whole image's values there, bit for bit, and
-    crops cut from it equal crops of the whole image."""
+def test_render_of_the_crop_region_equals_the_whole_image_there():
+    """Rendering only the rectangle the crops read gives the whole image's values there, bit
+    for bit, and crops cut from it equal crops of the whole image."""
     from datagen.config import BuildConfig
     from datagen.crops import crop_grasps, crop_reach, project
-    from datagen.render import window_mask
+    from datagen.render import crop_region
 
     config = BuildConfig().render
     duck = trimesh.load("meshes/duck.obj", force="mesh")
@@ -166,19 +166,28 @@ def test_windowed_render_equals_the_whole_image_where_crops_read():
     poses, intr, _ = sample_cameras(np.random.default_rng(5), 6, config)
     caster = MeshRaycaster.from_trimesh(duck)
     rng = np.random.default_rng(6)
-    # Grasp centres on and around the object, one far outside every image.
     centers = (duck.vertices[rng.choice(len(duck.vertices), 12)] @ T[:3, :3].T + T[:3, 3])
-    centers = np.vstack([centers, [[2.0, 0.0, 0.02]]])
     axes = rng.normal(size=(len(centers), 3))
     whole = render_depth_batch(caster, T, poses, intr, 600, 600, bounds=duck.bounds)
-    windows = [window_mask(np.stack(project(centers, poses[i], intr[i])[:2], axis=1),
+    regions = [crop_region(np.stack(project(centers, poses[i], intr[i])[:2], axis=1),
                            crop_reach(96), 600, 600) for i in range(len(poses))]
     part = render_depth_batch(caster, T, poses, intr, 600, 600, bounds=duck.bounds,
-                              windows=windows)
-    for i, mask in enumerate(windows):
-        assert 0 < mask.sum() < mask.size
-        np.testing.assert_array_equal(part[i][mask], whole[i][mask])
-        assert np.all(part[i][~mask] == 0)
+                              regions=regions)
+    for i, (r0, r1, c0, c1) in enumerate(regions):
+        inside = np.zeros((600, 600), dtype=bool)
+        inside[r0:r1 + 1, c0:c1 + 1] = True
+        assert 0 < inside.sum() < inside.size
+        np.testing.assert_array_equal(part[i][inside], whole[i][inside])
+        assert np.all(part[i][~inside] == 0)
         np.testing.assert_array_equal(
             crop_grasps(part[i], intr[i], poses[i], centers, axes, 0.05, 96, 32)[0],
             crop_grasps(whole[i], intr[i], poses[i], centers, axes, 0.05, 96, 32)[0])
+
+
+def test_crop_region_of_a_centre_outside_the_image_keeps_the_edge_pixels_it_reads():
+    from datagen.render import crop_region
+
+    # Above and left of a 100 x 80 image: the clamped bilinear read touches rows 0-1, cols 0-1.
+    assert crop_region(np.array([[-50.0, -70.0]]), 10.0, 100, 80) == (0, 1, 0, 1)
+    assert crop_region(np.array([[40.0, 30.0], [60.0, 35.0]]), 10.0, 100, 80) == (30, 70, 20, 45)
+    assert crop_region(np.zeros((0, 2)), 10.0, 100, 80) is None
