@@ -102,6 +102,10 @@ class GraspsConfig:
     num_approach_offsets: int = 5
     approach_dist: float = 0.1  # metres of approach path checked for collision
     table_clearance: float = 0.005  # metres the object is lifted in the collision check
+    # Metres of line checked back from each open jaw at sampling time, as Dex-Net's sampler
+    # does (`check_approach`): a candidate whose line meets the object is dropped; 0: off (the
+    # per-pose gripper sweep of the collision check already covers the approach).
+    approach_check_dist: float = 0.0
 
 
 @dataclass
@@ -382,6 +386,7 @@ RULES: dict[str, Rule] = {
     "grasps.num_approach_offsets": integer_at_least(1),
     "grasps.approach_dist": NON_NEGATIVE,
     "grasps.table_clearance": NON_NEGATIVE,
+    "grasps.approach_check_dist": NON_NEGATIVE,
     "quality.friction_coef": POSITIVE,
     "quality.num_cone_faces": integer_at_least(3),
     "quality.torque_scaling": POSITIVE,

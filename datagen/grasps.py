@@ -125,6 +125,39 @@ def coverage_prune(
     return np.asarray(kept, dtype=np.int64)
 
 
+def sampling_approaches(axes: np.ndarray) -> np.ndarray:
+    """(n, 3) unit approach directions of grasps with jaw axes (n, 3) at sampling time, before
+    any table is known: Dex-Net's grasp frame at approach angle 0, the horizontal (object-frame
+    x-y) direction (a_y, -a_x, 0) perpendicular to the jaw axis a, and (1, 0, 0) for a vertical
+    axis. The gripper comes from -approach towards the grasp."""
+    axes = np.asarray(axes, dtype=np.float64).reshape(-1, 3)
+    approach = np.stack([axes[:, 1], -axes[:, 0], np.zeros(len(axes))], axis=1)
+    norm = np.linalg.norm(approach, axis=1)
+    vertical = norm == 0.0
+    approach[vertical] = [1.0, 0.0, 0.0]
+    norm[vertical] = 1.0
+    return approach / norm[:, None]
+
+
+def approach_blocked(caster: MeshRaycaster, centers: np.ndarray, axes: np.ndarray,
+                     max_width: float, dist: float) -> np.ndarray:
+    """(n,) bool: the open jaws of n grasps cannot come in along their sampling approach.
+
+    centers (n, 3) metres, axes (n, 3) unit. Each open jaw sits at centre -+ max_width/2 along
+    the axis; a grasp is blocked when either jaw starts inside the object or the line from the
+    jaw `dist` metres back along -`sampling_approaches` meets its surface (Dex-Net's
+    `check_approach`, which marches the same lines on its SDF).
+    """
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+    n = len(centers)
+    half = 0.5 * max_width
+    jaws = np.concatenate([centers - half * axes, centers + half * axes])
+    back = -np.tile(sampling_approaches(axes), (2, 1))
+    t, _, hit = caster.cast(jaws, back)
+    blocked = (hit & (t <= dist)) | caster.contains(jaws)
+    return blocked[:n] | blocked[n:]
+
+
 def sample_antipodal(
     mesh,
     gripper: GripperConfig,
@@ -139,6 +172,8 @@ def sample_antipodal(
     along v is cast once (both jaws, all candidates in one batch); a pair is kept when both
     contacts' closing directions lie within atan(mu) of their inward normals and the width is
     within [min_width, max_width], then pruned greedily for coverage. Deterministic given rng.
+    With config.approach_check_dist > 0, a pair whose open jaws are blocked along their sampling
+    approach (`approach_blocked`) is dropped before pruning, as Dex-Net's sampler drops it.
 
     Every candidate's variates sit at fixed places of rng's stream (each draw is one batch of a
     size the config fixes), so a decision that flips for one candidate on another CPU (a ray
@@ -194,6 +229,10 @@ def sample_antipodal(
         & (gap1 >= slack)
         & in_friction_cones(axes, normals_in, mu)
     )
+    if config.approach_check_dist > 0:
+        cand = np.flatnonzero(ok)
+        ok[cand] = ~approach_blocked(caster, 0.5 * (contacts[cand, 0] + contacts[cand, 1]),
+                                     axes[cand], max_width, config.approach_check_dist)
     idx = np.flatnonzero(ok)
     grasp_centers = 0.5 * (contacts[idx, 0] + contacts[idx, 1])
     kept = idx[coverage_prune(grasp_centers, axes[idx], config, config.target_num_grasps)]

@@ -24,7 +24,7 @@ BAD = {
     "grasps.coverage_dist": -0.1, "grasps.coverage_angle_weight": -1.0,
     "grasps.table_alignment_deg": 95.0, "grasps.approach_offset_deg": 90.0,
     "grasps.num_approach_offsets": 0, "grasps.approach_dist": -0.1,
-    "grasps.table_clearance": -0.001,
+    "grasps.table_clearance": -0.001, "grasps.approach_check_dist": -0.2,
     "quality.friction_coef": -0.5, "quality.num_cone_faces": 2, "quality.torque_scaling": 0.0,
     "quality.sampling": "adaptive", "quality.num_samples": 0, "quality.min_samples": 0,
     "quality.max_samples": 0, "quality.confidence": 1.0, "quality.grip_draws": 0, "quality.pyramid_rotation": "spin",

@@ -185,3 +185,55 @@ def test_subset_and_len(sampled):
     assert len(picked) == 2
     np.testing.assert_array_equal(picked.contacts, g.contacts[[1, 4]])
     np.testing.assert_array_equal(g.subset(np.array([3])).widths, g.widths[[3]])
+
+
+@pytest.fixture(scope="module")
+def cube_and_wall():
+    """A 4 cm cube at the origin and, 3 cm behind its +y face, a wall 1 cm thick
+    (y in [0.05, 0.06]) and 12 cm across, wide enough for every line that leaves the cube's
+    middle nearly along +y to meet it."""
+    wall = trimesh.creation.box([0.12, 0.01, 0.12])
+    wall.apply_translation([0.0, 0.055, 0.0])
+    mesh = trimesh.util.concatenate([trimesh.creation.box([0.04, 0.04, 0.04]), wall])
+    assert mesh.is_watertight
+    return mesh
+
+
+def test_approach_line_blocked_by_another_part(cube_and_wall):
+    from datagen.grasps import approach_blocked, sampling_approaches
+
+    caster = MeshRaycaster.from_trimesh(cube_and_wall)
+    axes = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [1.0, 0, 0]])
+    # Axis +x comes in from +y (approach (0, -1, 0)), across the wall; axis -x from -y, open;
+    # axis +y from -x, open; the last grasp's jaws start inside the wall.
+    np.testing.assert_allclose(sampling_approaches(axes)[:3], [[0, -1, 0], [0, 1, 0], [1, 0, 0]])
+    centers = np.array([[0.0, 0, 0], [0.0, 0, 0], [0.0, 0, 0], [0.0, 0.055, 0]])
+    blocked = approach_blocked(caster, centers, axes, GRIPPER.max_width, 0.2)
+    assert blocked.tolist() == [True, False, False, True]
+    # The wall is 5 cm from the jaws: a 4 cm line stops short of it, a 6 cm one reaches it.
+    assert not approach_blocked(caster, centers[:1], axes[:1], GRIPPER.max_width, 0.04)[0]
+    assert approach_blocked(caster, centers[:1], axes[:1], GRIPPER.max_width, 0.06)[0]
+
+
+def test_approach_check_drops_blocked_candidates_only(cube_and_wall):
+    from datagen.grasps import approach_blocked
+
+    # No coverage pruning and no cap, so every valid candidate is kept and the two sets differ
+    # by the check alone.
+    loose = dataclasses.replace(CONFIG, coverage_dist=0.0, target_num_grasps=10**6,
+                                num_surface_samples=1000)
+    checked = dataclasses.replace(loose, approach_check_dist=0.2)
+    plain = sample_antipodal(cube_and_wall, GRIPPER, np.random.default_rng(3), loose)
+    kept = sample_antipodal(cube_and_wall, GRIPPER, np.random.default_rng(3), checked)
+    caster = MeshRaycaster.from_trimesh(cube_and_wall)
+    blocked = approach_blocked(caster, plain.centers, plain.axes, GRIPPER.max_width, 0.2)
+    assert set(kept.keys) == set(plain.keys[~blocked])
+    # Known answers on the cube: a grasp across x near its middle comes in from +y when its
+    # axis is +x (blocked by the wall), from -y when its axis is -x (open).
+    on_cube = np.all(np.abs(plain.centers) < 0.01, axis=1)
+    along_x = np.abs(plain.axes[:, 0]) > 0.98
+    toward_wall = on_cube & along_x & (plain.axes[:, 0] > 0)
+    away = on_cube & along_x & (plain.axes[:, 0] < 0)
+    assert toward_wall.any() and away.any()
+    assert not np.isin(plain.keys[toward_wall], kept.keys).any()
+    assert np.isin(plain.keys[away], kept.keys).all()
