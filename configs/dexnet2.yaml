@@ -4,7 +4,14 @@
 # Sources: docs/references.md (#fidelity, #robust-quality, #objects-and-stable-poses). What is
 # not a parameter (torques about the centre of mass in every sample, exact ray-cast contacts
 # instead of an SDF, continuous table alignment, the crop resampling) is listed with its effect
-# in docs/pipeline.md, "Where graspforge differs from Dex-Net's generator".
+# in docs/pipeline.md, "Where graspforge differs from Dex-Net's generator". This is the reading
+# with the release configuration's perturbation sigmas and the gripper file's finger radius;
+# configs/dexnet2-test-sigmas.yaml and configs/dexnet2-finger-radius.yaml are the other two
+# ("Settings Dex-Net 2.0 leaves open" in docs/pipeline.md). Measured: 42.6% positive on the 58
+# bundled meshes at one image per pose (Dex-Net 2.0 reports 21.2%), with
+#   datagen build --meshes meshes/ --out /tmp/dexnet2 --config configs/dexnet2.yaml \
+#       --images-per-pose 1 --workers 2
+#   datagen stats /tmp/dexnet2
 poses:
   merge_angle_deg: 0.0       # meshpy keeps one pose per hull facet; coplanar sinks not merged
 quality:

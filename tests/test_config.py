@@ -138,3 +138,17 @@ def test_dexnet2_profile_loads_with_dexnet_values():
     assert q.friction_std == pytest.approx(0.1 ** 0.5, abs=1e-3) and q.friction_max == float("inf")
     assert config.poses.merge_angle_deg == 0.0
     assert config.gripper == BuildConfig().gripper  # the YuMi, as default
+
+
+@pytest.mark.parametrize("profile, changed", [
+    ("dexnet2-test-sigmas", {"quality": {"sigma_grasp_trans": 0.005, "sigma_obj_trans": 0.01}}),
+    ("dexnet2-finger-radius", {"gripper": {"finger_radius": 0.005}}),
+])
+def test_dexnet2_readings_differ_from_the_profile_in_their_setting_only(profile, changed):
+    from pathlib import Path
+
+    from datagen.config import merge_config
+
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    release = load_config(configs / "dexnet2.yaml")
+    assert load_config(configs / f"{profile}.yaml") == merge_config(release, changed)

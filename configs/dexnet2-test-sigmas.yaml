@@ -1,0 +1,21 @@
+# Dex-Net 2.0 read with the perturbation sigmas of dex-net's own test/config.yaml (grasp
+# translation 0.005 m, object translation 0.01 m; rotations and friction as the release) instead
+# of the release configuration's (0.001 m, 0.005 m); everything else as configs/dexnet2.yaml.
+# Which of the two the released labels used is not published (docs/pipeline.md, "Settings
+# Dex-Net 2.0 leaves open"). Measured: 22.9% positive on the 58 bundled meshes at one image
+# per pose (Dex-Net 2.0 reports 21.2%), with
+#   datagen build --meshes meshes/ --out /tmp/dexnet2-test-sigmas \
+#       --config configs/dexnet2-test-sigmas.yaml --images-per-pose 1 --workers 2
+#   datagen stats /tmp/dexnet2-test-sigmas
+poses:
+  merge_angle_deg: 0.0       # meshpy keeps one pose per hull facet; coplanar sinks not merged
+quality:
+  sampling: fixed            # the mean of 25 perturbations, no stopping rule
+  num_samples: 25
+  grip_draws: 1              # plain Monte-Carlo mean
+  pyramid_rotation: fixed    # one deterministic friction-pyramid frame per contact
+  friction_mean: 0.5
+  friction_std: 0.316        # its code passes 0.1 as a variance: std sqrt(0.1)
+  friction_max: .inf         # clipped at 0 only
+  sigma_grasp_trans: 0.005   # metres (release: 0.001)
+  sigma_obj_trans: 0.01      # metres (release: 0.005)
