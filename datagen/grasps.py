@@ -221,23 +221,17 @@ def sample_antipodal(
     gap0 = np.linalg.norm(contacts[:, 0] - start0, axis=1)
     gap1 = np.linalg.norm(contacts[:, 1] - start1, axis=1)
     slack = 0.5 * (max_width - widths)
-    ok = (
-        found
-        & (widths >= gripper.min_width)
-        & (widths <= max_width)
-        & (gap0 >= slack)
-        & (gap1 >= slack)
-        & in_friction_cones(axes, normals_in, mu)
-    )
+    ok = (found & (widths >= gripper.min_width) & (widths <= max_width) & (gap0 >= slack)
+          & (gap1 >= slack) & in_friction_cones(axes, normals_in, mu))
+    grasp_centers = 0.5 * (contacts[:, 0] + contacts[:, 1])
     if config.approach_check_dist > 0:
         cand = np.flatnonzero(ok)
-        ok[cand] = ~approach_blocked(caster, 0.5 * (contacts[cand, 0] + contacts[cand, 1]),
-                                     axes[cand], max_width, config.approach_check_dist)
+        ok[cand] = ~approach_blocked(caster, grasp_centers[cand], axes[cand], max_width,
+                                     config.approach_check_dist)
     idx = np.flatnonzero(ok)
-    grasp_centers = 0.5 * (contacts[idx, 0] + contacts[idx, 1])
-    kept = idx[coverage_prune(grasp_centers, axes[idx], config, config.target_num_grasps)]
+    kept = idx[coverage_prune(grasp_centers[idx], axes[idx], config, config.target_num_grasps)]
     return Grasps(
-        centers=0.5 * (contacts[kept, 0] + contacts[kept, 1]),
+        centers=grasp_centers[kept],
         axes=axes[kept],
         widths=widths[kept],
         contacts=contacts[kept],
