@@ -122,6 +122,11 @@ class QualityConfig:
     # with grip_draws - 1 draws whose contacts are only checked (does the grasp grip at all?),
     # which estimate the grip probability for a fraction of the cost; 1: plain Monte-Carlo.
     grip_draws: int = 4
+    # Where each perturbation's standard variates come from: "random" (independent draws of the
+    # grasp's own stream), "antithetic" (pairs, the second the mirror of the first: normals
+    # negated, uniforms 1 - u; rounds hold whole pairs) or "sobol" (a scrambled Sobol sequence per
+    # grasp, scrambled from the grasp's own stream). All three give the same expected mean.
+    variates: str = "random"  # "random" | "antithetic" | "sobol"
     # The friction pyramid's rotation about each contact normal is arbitrary; "random" draws a
     # fresh one per perturbation sample so the robust mean integrates it out, "fixed" keeps
     # Dex-Net's single frame.
@@ -391,6 +396,7 @@ RULES: dict[str, Rule] = {
     "quality.max_samples": integer_at_least(1),
     "quality.confidence": (lambda v: 0 < v < 1, "a number in (0, 1)"),
     "quality.grip_draws": integer_at_least(1),
+    "quality.variates": one_of(("random", "antithetic", "sobol")),
     "quality.pyramid_rotation": one_of(("random", "fixed")),
     "quality.sigma_grasp_trans": NON_NEGATIVE,
     "quality.sigma_grasp_rot": NON_NEGATIVE,

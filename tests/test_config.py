@@ -27,7 +27,7 @@ BAD = {
     "grasps.table_clearance": -0.001,
     "quality.friction_coef": -0.5, "quality.num_cone_faces": 2, "quality.torque_scaling": 0.0,
     "quality.sampling": "adaptive", "quality.num_samples": 0, "quality.min_samples": 0,
-    "quality.max_samples": 0, "quality.confidence": 1.0, "quality.grip_draws": 0, "quality.pyramid_rotation": "spin",
+    "quality.max_samples": 0, "quality.confidence": 1.0, "quality.grip_draws": 0, "quality.variates": "halton", "quality.pyramid_rotation": "spin",
     "quality.sigma_grasp_trans": -1.0, "quality.sigma_grasp_rot": -1.0,
     "quality.sigma_obj_trans": -1.0, "quality.sigma_obj_rot": -1.0,
     "quality.friction_mean": -0.5, "quality.friction_std": -0.1, "quality.friction_max": 0.0,
