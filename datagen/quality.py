@@ -8,6 +8,7 @@ inside. Robust quality averages epsilon over perturbations of grasp pose, object
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -233,16 +234,57 @@ def grasp_streams(rng: np.random.Generator, n: int) -> list[np.random.Generator]
     return rng.spawn(n)
 
 
-def draw_variates(rngs, k: int) -> tuple[np.ndarray, np.ndarray]:
+def variate_streams(rngs, variates: str = "random") -> list:
+    """What `draw_variates` reads for each grasp: its Generator for "random" and "antithetic";
+    for "sobol" a scrambled Sobol sequence (scipy.stats.qmc.Sobol, NORMALS_PER_SAMPLE +
+    UNIFORMS_PER_SAMPLE dimensions) whose scrambling is drawn from the grasp's own Generator, so
+    its points depend on that grasp alone."""
+    if variates != "sobol":
+        return list(rngs)
+    from scipy.stats import qmc
+
+    # The scrambling's seed is a draw from the stream: given a Generator, qmc.Sobol would spawn
+    # from its SeedSequence instead, which depends on how often that was spawned before.
+    return [qmc.Sobol(NORMALS_PER_SAMPLE + UNIFORMS_PER_SAMPLE, scramble=True,
+                      rng=int(rng.integers(2**63))) for rng in rngs]
+
+
+# A Sobol coordinate is a multiple of 2^-32 (scipy's default bits) and may be exactly 0, whose
+# inverse normal CDF is -inf; half a grid step keeps every point inside (0, 1).
+SOBOL_HALF_STEP = 2.0**-33
+
+
+def draw_variates(rngs, k: int, variates: str = "random") -> tuple[np.ndarray, np.ndarray]:
     """The next k samples' standard variates of each grasp's own stream.
 
-    rngs : n Generators, one per grasp. Returns normals (n, k, NORMALS_PER_SAMPLE) and uniforms
-    (n, k, UNIFORMS_PER_SAMPLE) in [0, 1); sample j of grasp i is the j-th draw of rngs[i], so it
-    does not depend on any other grasp or on any decision made about another grasp.
+    rngs : n Generators, one per grasp (for "sobol", what `variate_streams` made of them).
+    Returns normals (n, k, NORMALS_PER_SAMPLE) and uniforms (n, k, UNIFORMS_PER_SAMPLE) in
+    [0, 1); sample j of grasp i is drawn from rngs[i] alone, so it does not depend on any other
+    grasp or on any decision made about another grasp.
+    "random": the j-th draws of the stream. "antithetic": k even; the stream's j-th draw is
+    sample 2j and its mirror (normals negated, uniforms 1 - u) sample 2j + 1, so every pair has
+    the same distribution as two independent samples but errors that partly cancel. "sobol":
+    the sequence's next k points, normals by the inverse normal CDF.
     """
     n = len(rngs)
     normals = np.empty((n, k, NORMALS_PER_SAMPLE))
     uniforms = np.empty((n, k, UNIFORMS_PER_SAMPLE))
+    if variates == "sobol":
+        for i, engine in enumerate(rngs):
+            with warnings.catch_warnings():  # rounds are not powers of 2; the points stay uniform
+                warnings.simplefilter("ignore", UserWarning)
+                points = engine.random(k)
+            points = np.clip(points, SOBOL_HALF_STEP, 1.0 - SOBOL_HALF_STEP)
+            normals[i] = ndtri(points[:, :NORMALS_PER_SAMPLE])
+            uniforms[i] = points[:, NORMALS_PER_SAMPLE:]
+        return normals, uniforms
+    if variates == "antithetic":
+        if k % 2:
+            raise ValueError(f"draw_variates: antithetic variates come in pairs, not {k} samples")
+        draws = draw_variates(rngs, k // 2)
+        normals[:, 0::2], uniforms[:, 0::2] = draws
+        normals[:, 1::2], uniforms[:, 1::2] = -draws[0], 1.0 - draws[1]
+        return normals, uniforms
     for i, rng in enumerate(rngs):
         rng.standard_normal(out=normals[i])
         rng.random(out=uniforms[i])
@@ -375,17 +417,50 @@ class _Tally:
     evaluated_grips: np.ndarray  # of those, gripping ones (epsilon possibly > 0)
     total: np.ndarray  # sum of their epsilon
     total_sq: np.ndarray  # sum of their epsilon squared
+    # (n, 4, 4) sums over independent units (antithetic pairs) of the outer product of the
+    # unit's (draws, grips, evaluated grips, epsilon sum): what a paired standard error needs.
+    unit_moments: np.ndarray
 
     @classmethod
     def zeros(cls, n: int) -> "_Tally":
-        return cls(*(np.zeros(n, dtype=np.int64) for _ in range(4)), np.zeros(n), np.zeros(n))
+        return cls(*(np.zeros(n, dtype=np.int64) for _ in range(4)), np.zeros(n), np.zeros(n),
+                   np.zeros((n, 4, 4)))
 
-    def estimate(self) -> tuple[np.ndarray, np.ndarray]:
+    def add(self, idx: np.ndarray, eps: np.ndarray, grips: np.ndarray, k: int, paired: bool):
+        """Add a round: eps, grips (len(idx), draws), the first k draws of each row evaluated;
+        with paired, draws 2j and 2j + 1 form one unit."""
+        evaluated_grips = grips & (np.arange(grips.shape[1]) < k)
+        self.draws[idx] += grips.shape[1]
+        self.grips[idx] += grips.sum(axis=1)
+        self.evaluated[idx] += k
+        self.evaluated_grips[idx] += evaluated_grips.sum(axis=1)
+        self.total[idx] += eps.sum(axis=1)
+        self.total_sq[idx] += np.square(eps).sum(axis=1)
+        if paired:
+            units = np.stack([np.ones_like(eps), grips, evaluated_grips, eps], axis=-1)
+            units = units.reshape(len(idx), -1, 2, 4).sum(axis=2)
+            self.unit_moments[idx] += np.einsum("nui,nuj->nij", units, units)
+
+    def estimate(self, paired: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """(mean, standard error): P(grip) from every draw times the mean epsilon of the
-        evaluated gripping draws; the error adds both parts' variances (delta method)."""
+        evaluated gripping draws. Independent draws: the error adds both parts' variances (delta
+        method). Paired: the delta method over independent pairs; the mean's linearisation is
+        a sum over units of m (G - p D) / sum D + p (E - m H) / sum H (unit's draws D, grips G,
+        evaluated grips H, epsilon sum E), whose variance the squared sums estimate; this also
+        keeps the covariance that pairing creates between the two parts."""
         p = self.grips / np.maximum(self.draws, 1)
         ng = np.maximum(self.evaluated_grips, 1)
         mean_grip = np.where(self.evaluated_grips > 0, self.total / ng, 0.0)
+        if paired:
+            zero = np.zeros_like(p)
+            weights = (np.stack([-p, np.ones_like(p), zero, zero], axis=-1)
+                       * (mean_grip / np.maximum(self.draws, 1))[:, None]
+                       + np.stack([zero, zero, -mean_grip, np.ones_like(p)], axis=-1)
+                       * (p / ng)[:, None])
+            units = self.draws // 2
+            var = (np.einsum("ni,nij,nj->n", weights, self.unit_moments, weights)
+                   * units / np.maximum(units - 1, 1))  # as ddof=1 over the pairs
+            return p * mean_grip, np.sqrt(np.maximum(var, 0.0))
         spread = np.maximum(self.total_sq - self.total * mean_grip, 0.0)
         var_grip = np.where(self.evaluated_grips > 1,
                             spread / np.maximum(self.evaluated_grips - 1, 1), 0.0)
@@ -421,6 +496,10 @@ def robust_labels(
     config.confidence interval of its mean, mean +- z * std_err, excludes
     config.label_threshold (and at least two gripping samples were evaluated, or none of its
     draws grips), or at config.max_samples.
+    config.variates (`draw_variates`): "antithetic" rounds every sample count up to an even one
+    (whole pairs; evaluated and check-only draws pair among themselves) and takes the standard
+    error over pairs; "sobol" uses the independent-draw error, which ignores what the sequence's
+    balance gains (docs/performance.md measures the intervals' coverage).
     rng : one Generator per grasp (a build keys each by its grasp, `stage_rng`), or one Generator
     that `grasp_streams` splits. Every grasp draws from its own stream, so its samples, its
     stopping round and its label depend on it alone: not on which other grasps are labelled in
@@ -436,20 +515,23 @@ def robust_labels(
     if quality is None:
         quality = grasp_epsilons(caster, centers, axes, config.friction_coef, *physics)
     sequential = config.sampling == "sequential"
-    round_size = config.min_samples if sequential else config.num_samples
-    limit = config.max_samples if sequential else config.num_samples
+    paired = config.variates == "antithetic"
+    even = (lambda count: count + count % 2) if paired else (lambda count: count)  # noqa: E731
+    round_size = even(config.min_samples if sequential else config.num_samples)
+    limit = even(config.max_samples if sequential else config.num_samples)
     z = float(ndtri(0.5 + 0.5 * config.confidence))
     rngs = grasp_streams(rng, n) if isinstance(rng, np.random.Generator) else list(rng)
     if len(rngs) != n:
         raise ValueError(f"robust_labels: {len(rngs)} random streams for {n} grasps")
+    streams = variate_streams(rngs, config.variates)
     tally = _Tally.zeros(n)
     open_ = np.ones(n, dtype=bool)
     while open_.any():
         k = min(round_size, limit - int(tally.evaluated[open_].max()))
         per_grasp = k * config.grip_draws
         idx = np.flatnonzero(open_)
-        draws = sample_perturbations(centers[idx], axes[idx], center_of_mass, config,
-                                     [rngs[i] for i in idx], per_grasp)
+        normals, uniforms = draw_variates([streams[i] for i in idx], per_grasp, config.variates)
+        draws = perturb(centers[idx], axes[idx], center_of_mass, config, normals, uniforms)
         evaluate = np.broadcast_to(np.arange(per_grasp) < k, (len(idx), per_grasp))
         eps, grips = _epsilons_and_grips(
             caster, draws.centers.reshape(-1, 3), draws.axes.reshape(-1, 3),
@@ -457,17 +539,12 @@ def robust_labels(
             evaluate=evaluate.reshape(-1),
         )
         eps, grips = eps.reshape(len(idx), per_grasp), grips.reshape(len(idx), per_grasp)
-        tally.draws[idx] += per_grasp
-        tally.grips[idx] += grips.sum(axis=1)
-        tally.evaluated[idx] += k
-        tally.evaluated_grips[idx] += (grips & evaluate).sum(axis=1)
-        tally.total[idx] += eps.sum(axis=1)
-        tally.total_sq[idx] += np.square(eps).sum(axis=1)
-        mean, std_err = tally.estimate()
+        tally.add(idx, eps, grips, k, paired)
+        mean, std_err = tally.estimate(paired)
         decided = ((np.abs(mean - config.label_threshold) > z * std_err)
                    & ((tally.evaluated_grips >= 2) | (tally.grips == 0)))
         open_ &= ~decided & (tally.evaluated < limit) if sequential else False
-    mean, std_err = tally.estimate()
+    mean, std_err = tally.estimate(paired)
     return RobustLabels(mean, quality, tally.evaluated, std_err)
 
 

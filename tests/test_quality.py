@@ -459,3 +459,87 @@ def test_a_grasps_label_does_not_depend_on_the_other_grasps(cube_grasps):
     np.testing.assert_array_equal(part.robust, full.robust[subset])
     np.testing.assert_array_equal(part.samples, full.samples[subset])
     np.testing.assert_array_equal(part.std_err, full.std_err[subset])
+
+
+# --- where the perturbations' standard variates come from (quality.variates) ------------------
+
+
+def test_antithetic_pairs_are_exact_mirrors_of_the_streams_draws():
+    from datagen.quality import draw_variates
+
+    seeds = np.random.SeedSequence(11).spawn(3)
+    normals, uniforms = draw_variates([np.random.default_rng(s) for s in seeds], 8, "antithetic")
+    np.testing.assert_array_equal(normals[:, 1::2], -normals[:, 0::2])
+    np.testing.assert_array_equal(uniforms[:, 1::2], 1.0 - uniforms[:, 0::2])
+    # The first of each pair is the stream's own draw, as "random" would give it for 4 samples.
+    plain = draw_variates([np.random.default_rng(s) for s in seeds], 4)
+    np.testing.assert_array_equal(normals[:, 0::2], plain[0])
+    np.testing.assert_array_equal(uniforms[:, 0::2], plain[1])
+    with pytest.raises(ValueError, match="pairs"):
+        draw_variates([np.random.default_rng(0)], 3, "antithetic")
+
+
+def test_sobol_points_of_a_grasp_depend_on_it_alone_and_are_balanced():
+    from datagen.quality import draw_variates, variate_streams
+
+    seeds = np.random.SeedSequence(12).spawn(4)
+    streams = lambda index: variate_streams([np.random.default_rng(seeds[i]) for i in index], "sobol")  # noqa: E731
+    all_normals, all_uniforms = draw_variates(streams([0, 1, 2, 3]), 64, "sobol")
+    # Grasp 2 alone, and in two rounds of 24 + 40: the same points, bit for bit.
+    alone = streams([2])
+    first, second = draw_variates(alone, 24, "sobol"), draw_variates(alone, 40, "sobol")
+    np.testing.assert_array_equal(np.concatenate([first[0], second[0]], axis=1)[0], all_normals[2])
+    np.testing.assert_array_equal(np.concatenate([first[1], second[1]], axis=1)[0], all_uniforms[2])
+    assert not np.array_equal(all_normals[1], all_normals[2])  # each grasp its own scrambling
+    # 64 points of a scrambled Sobol sequence put exactly one point in each of 64 equal
+    # intervals of every coordinate; the normals map back to their coordinates by the CDF.
+    from scipy.special import ndtr
+
+    for coordinates in (ndtr(all_normals), all_uniforms):
+        cells = np.sort(np.floor(coordinates * 64).astype(int), axis=1)
+        np.testing.assert_array_equal(cells, np.broadcast_to(np.arange(64)[None, :, None], cells.shape))
+    assert np.isfinite(all_normals).all()
+
+
+@pytest.mark.parametrize("variates", ["antithetic", "sobol"])
+def test_variates_keep_the_robust_mean(cube_grasps, variates):
+    """Every source of variates estimates the same mean: at 1,000 samples the robust values
+    agree with the plain Monte-Carlo ones within their standard errors."""
+    caster, centers, axes = cube_grasps
+    plain = QualityConfig(sampling="fixed", num_samples=1000, grip_draws=1, label_threshold=0.02)
+    other = dataclasses.replace(plain, variates=variates)
+    a = robust_labels(caster, centers, axes, np.zeros(3), plain, 0.05, 0.01, np.random.default_rng(8))
+    b = robust_labels(caster, centers, axes, np.zeros(3), other, 0.05, 0.01, np.random.default_rng(9))
+    assert np.all(np.abs(a.robust - b.robust) <= 5.0 * np.hypot(a.std_err, b.std_err) + 1e-12)
+    assert np.count_nonzero(a.robust) >= 6
+
+
+def test_antithetic_error_is_that_of_the_pair_means(cube_grasps):
+    """With one grip draw the estimate is the plain mean, and its standard error is that of
+    the means of the independent pairs; odd round sizes are rounded up to whole pairs."""
+    caster, centers, axes = cube_grasps
+    config = QualityConfig(sampling="fixed", num_samples=39, grip_draws=1, variates="antithetic")
+    labels = robust_labels(caster, centers, axes, np.zeros(3), config, 0.05, 0.01,
+                           np.random.default_rng(4))
+    np.testing.assert_array_equal(labels.samples, 40)
+    from datagen.quality import _epsilons_and_grips, draw_variates, grasp_streams, perturb
+
+    streams = grasp_streams(np.random.default_rng(4), len(centers))
+    for i in range(len(centers)):
+        normals, uniforms = draw_variates(streams[i:i + 1], 40, "antithetic")
+        d = perturb(centers[i:i + 1], axes[i:i + 1], np.zeros(3), config, normals, uniforms)
+        eps, _ = _epsilons_and_grips(caster, d.centers[0], d.axes[0], d.friction[0], np.zeros(3),
+                                     config, 0.05, 0.01, pyramid_angle=d.pyramid_angle[0])
+        pairs = eps.reshape(20, 2).mean(axis=1)
+        assert labels.robust[i] == pytest.approx(eps.mean(), rel=1e-12, abs=1e-18)
+        assert labels.std_err[i] == pytest.approx(pairs.std(ddof=1) / np.sqrt(20), rel=1e-9,
+                                                  abs=1e-15)
+
+
+def test_antithetic_sequential_rounds_hold_whole_pairs(cube_grasps):
+    caster, centers, axes = cube_grasps
+    config = _sequential(min_samples=9, max_samples=79, label_threshold=0.02, variates="antithetic")
+    labels = robust_labels(caster, centers, axes, np.zeros(3), config, 0.05, 0.01,
+                           np.random.default_rng(0))
+    assert np.all(labels.samples % 10 == 0) and labels.samples.max() <= 80
+    assert labels.samples.max() > labels.samples.min()
