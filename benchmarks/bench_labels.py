@@ -4,15 +4,22 @@ On `--grasps` antipodal grasps of each of `--meshes` bundled meshes (ingested as
 grasps from datagen.grasps, every grasp whether or not it collides: collisions do not change
 the robust metric), with the release perturbation sigmas:
 
-  - reference: the robust mean over `--reference` samples (default 2,000) per grasp, with random
-    pyramid rotations, from its own seed; its label is taken as the truth;
+  - reference: the grip-stratified robust mean (grip_draws 4) of up to `--reference` evaluated
+    samples (default 10,000) per grasp, with random pyramid rotations, from its own seed; its
+    label is taken as the truth. To keep it affordable it is sequential: rounds of 500, and a
+    grasp stops early once its 5-sigma interval (two-sided 1 - 5.7e-7) excludes the threshold,
+    so only grasps near the threshold draw all 10,000;
   - label error of fixed sampling (25, plain Monte-Carlo: Dex-Net's) and of sequential
     sampling (the default config: grip-stratified rounds of min_samples until the confidence
-    interval excludes the threshold, or max_samples), with the mean samples evaluated per grasp
-    and the labelling time of each (one core); the error is also given on the grasps the
-    reference itself decides (its 99% interval excludes the threshold), and the reference's own
-    expected error (a grasp within a standard error of the threshold is a coin flip even at
-    2,000 samples) is printed as the floor no sampler can go below against it;
+    interval excludes the threshold, or max_samples), and of every `--fixed` and `--sequential`
+    setting (`quality.variates` among them), with its 95% interval (binomial, over grasps), the
+    mean samples evaluated per grasp and the labelling time of each relative to fixed-25's, all
+    in one run on one core; the error is also given on the grasps the reference itself decides
+    (its 99% interval excludes the threshold), and the reference's own expected error (a grasp
+    within a standard error of the threshold is a coin flip even at 10,000 samples) is printed
+    as the floor no sampler can go below against it; "covers" is the share of grasps whose
+    setting's interval (its confidence, both standard errors combined) holds the reference mean,
+    a check that the standard error is not too small;
   - the pyramid artefact: the share of labels (means of `--flip-samples` perturbations) that
     flip when every friction pyramid is rotated by pi/16, pi/8 or 3pi/16 with the perturbation
     draws held fixed, for one fixed pyramid frame (before) and for a random rotation per sample
@@ -20,7 +27,8 @@ the robust metric), with the release perturbation sigmas:
     rotations only Monte-Carlo noise is left, which shrinks with more samples.
 
     .venv/bin/python benchmarks/bench_labels.py [--meshes duck bunny ...] [--grasps 100]
-        [--reference 2000] [--flip-samples 100] [--sequential min:max:confidence:grip_draws ...]
+        [--reference 10000] [--flip-samples 100] [--fixed samples:grip_draws:variates ...]
+        [--sequential min:max:confidence:grip_draws[:variates] ...]
 """
 
 from __future__ import annotations
@@ -37,10 +45,11 @@ import numpy as np  # noqa: E402
 from datagen.config import BuildConfig, QualityConfig  # noqa: E402
 from datagen.grasps import sample_antipodal  # noqa: E402
 from datagen.ingest import list_meshes, prepare_mesh  # noqa: E402
-from scipy.special import ndtr  # noqa: E402
+from scipy.special import ndtr, ndtri  # noqa: E402
 
 from datagen.quality import grasp_epsilons, robust_labels, sample_perturbations  # noqa: E402
 from datagen.raycast import MeshRaycaster  # noqa: E402
+from scipy.stats import qmc  # noqa: E402, F401  (imported here so no setting's time pays for it)
 from datagen.seeding import stage_rng  # noqa: E402
 
 MESHES = ("duck", "bunny", "mug", "can", "bread", "teddy")
@@ -73,29 +82,40 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--meshes", nargs="+", default=list(MESHES))
     parser.add_argument("--grasps", type=int, default=100, help="grasps per mesh")
-    parser.add_argument("--reference", type=int, default=2000, help="samples of the reference")
+    parser.add_argument("--reference", type=int, default=10_000,
+                        help="most samples of the reference")
     parser.add_argument("--flip-samples", type=int, default=100,
                         help="perturbations per label in the pyramid-rotation flip test")
+    parser.add_argument("--fixed", nargs="*", default=[],
+                        help="extra fixed settings to try, as samples:grip_draws:variates")
     parser.add_argument("--sequential", nargs="*", default=[],
-                        help="extra sequential settings to try, as min:max:confidence:grip_draws")
+                        help="extra sequential settings to try, as "
+                             "min:max:confidence:grip_draws[:variates]")
     args = parser.parse_args()
     config = BuildConfig()
     q = config.quality
     gripper = config.gripper
-    fixed = dataclasses.replace(q, sampling="fixed", num_samples=25, grip_draws=1)
-    reference = dataclasses.replace(q, sampling="fixed", num_samples=args.reference, grip_draws=1)
-    default = f"{q.min_samples}:{q.max_samples}:{q.confidence}:{q.grip_draws}"
+    fixed = dataclasses.replace(q, sampling="fixed", num_samples=25, grip_draws=1,
+                                variates="random")
+    reference = dataclasses.replace(q, sampling="sequential", min_samples=500,
+                                    max_samples=args.reference, confidence=1 - 2 * ndtr(-5.0),
+                                    grip_draws=4, variates="random")
+    default = f"{q.min_samples}:{q.max_samples}:{q.confidence}:{q.grip_draws}:{q.variates}"
     settings = {"fixed-25": fixed, f"sequential {default} (default)": q}
+    for text in args.fixed:
+        count, grip, variates = text.split(":")
+        settings[f"fixed {text}"] = dataclasses.replace(
+            fixed, num_samples=int(count), grip_draws=int(grip), variates=variates)
     for text in args.sequential:
-        lo, hi, conf, grip = text.split(":")
+        lo, hi, conf, grip, *variates = text.split(":")
         settings[f"sequential {text}"] = dataclasses.replace(
             q, min_samples=int(lo), max_samples=int(hi), confidence=float(conf),
-            grip_draws=int(grip))
+            grip_draws=int(grip), variates=variates[0] if variates else q.variates)
 
     print(f"meshes {' '.join(args.meshes)}, {args.grasps} grasps each, reference "
           f"{args.reference} samples, threshold {q.label_threshold}, one core, load avg "
           f"{os.getloadavg()[0]:.2f}")
-    truth, decided, floor = [], [], []
+    truth, decided, floor, ref_samples = [], [], [], []
     results, flips = {name: [] for name in settings}, {"before": [], "after": []}
     for name in args.meshes:
         caster, grasps, com = mesh_grasps(name, config, args.grasps)
@@ -106,12 +126,15 @@ def main() -> None:
         gap = np.abs(ref.robust - q.label_threshold)
         decided.append(gap > 2.576 * ref.std_err)
         floor.append(ndtr(-gap / np.maximum(ref.std_err, 1e-300)))
+        ref_samples.append(ref.samples)
         for label, setting in settings.items():
             start = time.perf_counter()
             out = robust_labels(caster, grasps.centers, grasps.axes, com, setting, *physics[1:],
                                 np.random.default_rng(1))
-            results[label].append((out.robust > q.label_threshold, out.samples,
-                                   time.perf_counter() - start))
+            seconds = time.perf_counter() - start
+            z = ndtri(0.5 + 0.5 * setting.confidence)
+            covers = np.abs(out.robust - ref.robust) <= z * np.hypot(out.std_err, ref.std_err)
+            results[label].append((out.robust > q.label_threshold, out.samples, seconds, covers))
         for when, rotation in (("before", "fixed"), ("after", "random")):
             setting = dataclasses.replace(fixed, pyramid_rotation=rotation,
                                           num_samples=args.flip_samples)
@@ -122,22 +145,26 @@ def main() -> None:
         print(f"  {name}: {len(grasps)} grasps, {truth[-1].mean():.1%} positive by the reference")
 
     truth, decided, floor = map(np.concatenate, (truth, decided, floor))
-    print(f"\n{len(truth)} grasps, {truth.mean():.1%} positive by the {args.reference}-sample "
-          f"reference; its own expected label error {floor.mean():.1%} (the floor); "
-          f"{decided.mean():.1%} of grasps decided by it at 99%")
-    print(f"{'sampling':<36} {'label error':>13} {'on decided':>10} {'mean samples':>13} "
-          f"{'max':>5} {'time (s)':>9} {'vs fixed-25':>11}")
+    ref_samples = np.concatenate(ref_samples)
+    print(f"\n{len(truth)} grasps, {truth.mean():.1%} positive by the reference (up to "
+          f"{args.reference} samples, mean {ref_samples.mean():.0f}, "
+          f"{np.mean(ref_samples == ref_samples.max()):.1%} at the cap); its own expected label "
+          f"error {floor.mean():.2%} (the floor); {decided.mean():.1%} of grasps decided by it "
+          "at 99%")
+    print(f"{'sampling':<46} {'label error':>13} {'on decided':>10} {'mean samples':>13} "
+          f"{'max':>5} {'covers':>7} {'time (s)':>9} {'vs fixed-25':>11}")
     base_time = sum(r[2] for r in results["fixed-25"])
     for label, parts in results.items():
         labels = np.concatenate([p[0] for p in parts])
         samples = np.concatenate([p[1] for p in parts])
         seconds = sum(p[2] for p in parts)
+        covers = np.concatenate([p[3] for p in parts])
         error = np.mean(labels != truth)
         half = 1.96 * np.sqrt(error * (1 - error) / len(truth))
         on_decided = np.mean(labels[decided] != truth[decided])
-        print(f"{label:<36} {error:>6.1%} +-{half:.1%} {on_decided:>10.1%} "
-              f"{samples.mean():>13.1f} {samples.max():>5d} {seconds:>9.2f} "
-              f"{seconds / base_time:>10.2f}x")
+        print(f"{label:<46} {error:>6.1%} +-{half:.1%} {on_decided:>10.1%} "
+              f"{samples.mean():>13.1f} {samples.max():>5d} {covers.mean():>7.1%} "
+              f"{seconds:>9.2f} {seconds / base_time:>10.2f}x")
     print(f"\n{args.flip_samples}-sample labels flipped by a pyramid rotation of pi/16, pi/8, "
           "3pi/16 (same perturbation draws):")
     print(f"  one fixed pyramid frame (Dex-Net): {np.mean(flips['before']):.1%}")
