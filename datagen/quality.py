@@ -8,7 +8,7 @@ inside. Robust quality averages epsilon over perturbations of grasp pose, object
 
 from __future__ import annotations
 
-import warnings
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -234,24 +234,66 @@ def grasp_streams(rng: np.random.Generator, n: int) -> list[np.random.Generator]
     return rng.spawn(n)
 
 
-def variate_streams(rngs, variates: str = "random") -> list:
-    """What `draw_variates` reads for each grasp: its Generator for "random" and "antithetic";
-    for "sobol" a scrambled Sobol sequence (scipy.stats.qmc.Sobol, NORMALS_PER_SAMPLE +
-    UNIFORMS_PER_SAMPLE dimensions) whose scrambling is drawn from the grasp's own Generator, so
-    its points depend on that grasp alone."""
-    if variates != "sobol":
-        return list(rngs)
+SOBOL_BITS = 32  # binary digits of each Sobol coordinate
+
+
+@functools.lru_cache(maxsize=None)
+def sobol_base(m: int) -> np.ndarray:
+    """The first 2^m points of the unscrambled Sobol sequence (scipy.stats.qmc.Sobol) in
+    NORMALS_PER_SAMPLE + UNIFORMS_PER_SAMPLE dimensions, as integers: (2^m, 15) uint32, the
+    coordinates times 2^SOBOL_BITS."""
     from scipy.stats import qmc
 
-    # The scrambling's seed is a draw from the stream: given a Generator, qmc.Sobol would spawn
-    # from its SeedSequence instead, which depends on how often that was spawned before.
-    return [qmc.Sobol(NORMALS_PER_SAMPLE + UNIFORMS_PER_SAMPLE, scramble=True,
-                      rng=int(rng.integers(2**63))) for rng in rngs]
+    engine = qmc.Sobol(NORMALS_PER_SAMPLE + UNIFORMS_PER_SAMPLE, scramble=False, bits=SOBOL_BITS)
+    points = (engine.random_base2(m) * 2.0**SOBOL_BITS).astype(np.uint32)  # exact integers
+    points.flags.writeable = False  # shared by every caller through the cache
+    return points
 
 
-# A Sobol coordinate is a multiple of 2^-32 (scipy's default bits) and may be exactly 0, whose
-# inverse normal CDF is -inf; half a grid step keeps every point inside (0, 1).
-SOBOL_HALF_STEP = 2.0**-33
+@dataclass
+class ScrambledSobol:
+    """One grasp's scrambled Sobol sequence: Matousek's linear matrix scrambling and a digital
+    shift (what qmc.Sobol(scramble=True) applies), drawn from the grasp's own Generator."""
+
+    columns: np.ndarray  # (15, SOBOL_BITS) uint32: column b of the lower-triangular matrix
+    shift: np.ndarray  # (15,) uint32 digital shift
+    drawn: int = 0  # points of the sequence used so far
+
+    @classmethod
+    def from_rng(cls, rng: np.random.Generator) -> "ScrambledSobol":
+        d = NORMALS_PER_SAMPLE + UNIFORMS_PER_SAMPLE
+        bit = np.left_shift(np.uint32(1), np.arange(SOBOL_BITS, dtype=np.uint32))
+        # Digit b of a coordinate flips itself and, at random, each less significant digit.
+        columns = (rng.integers(0, 2**SOBOL_BITS, (d, SOBOL_BITS), dtype=np.uint32)
+                   & (bit - np.uint32(1))) | bit
+        return cls(columns, rng.integers(0, 2**SOBOL_BITS, d, dtype=np.uint32))
+
+
+def variate_streams(rngs, variates: str = "random") -> list:
+    """What `draw_variates` reads for each grasp: its Generator for "random" and "antithetic";
+    for "sobol" a `ScrambledSobol` whose scrambling is drawn from the grasp's own Generator, so
+    its points depend on that grasp alone. (One qmc.Sobol engine per grasp scrambles the same
+    way but cost about a fifth of a grasp's labelling time; this is vectorised over grasps.)"""
+    if variates != "sobol":
+        return list(rngs)
+    return [ScrambledSobol.from_rng(rng) for rng in rngs]
+
+
+def sobol_points(streams: list, k: int) -> np.ndarray:
+    """The next k points of each of n `ScrambledSobol` streams, (n, k, 15) in (0, 1): the
+    centre of each point's 2^-32 cell, so the inverse normal CDF stays finite."""
+    start = np.array([stream.drawn for stream in streams])
+    index = start[:, None] + np.arange(k)
+    base = sobol_base(int(index.max()).bit_length())[index]  # (n, k, 15)
+    columns = np.stack([stream.columns for stream in streams])[:, None]  # (n, 1, 15, bits)
+    shift = np.stack([stream.shift for stream in streams])[:, None]  # (n, 1, 15)
+    # y = L x + shift: digit b of x, where set, adds column b of the grasp's matrix (mod 2).
+    scrambled = np.broadcast_to(shift, base.shape).copy()
+    for b in range(SOBOL_BITS):
+        scrambled ^= ((base >> np.uint32(b)) & np.uint32(1)) * columns[..., b]
+    for stream in streams:
+        stream.drawn += k
+    return (scrambled + 0.5) * 2.0**-SOBOL_BITS
 
 
 def draw_variates(rngs, k: int, variates: str = "random") -> tuple[np.ndarray, np.ndarray]:
@@ -270,14 +312,8 @@ def draw_variates(rngs, k: int, variates: str = "random") -> tuple[np.ndarray, n
     normals = np.empty((n, k, NORMALS_PER_SAMPLE))
     uniforms = np.empty((n, k, UNIFORMS_PER_SAMPLE))
     if variates == "sobol":
-        for i, engine in enumerate(rngs):
-            with warnings.catch_warnings():  # rounds are not powers of 2; the points stay uniform
-                warnings.simplefilter("ignore", UserWarning)
-                points = engine.random(k)
-            points = np.clip(points, SOBOL_HALF_STEP, 1.0 - SOBOL_HALF_STEP)
-            normals[i] = ndtri(points[:, :NORMALS_PER_SAMPLE])
-            uniforms[i] = points[:, NORMALS_PER_SAMPLE:]
-        return normals, uniforms
+        points = sobol_points(list(rngs), k)
+        return ndtri(points[..., :NORMALS_PER_SAMPLE]), points[..., NORMALS_PER_SAMPLE:]
     if variates == "antithetic":
         if k % 2:
             raise ValueError(f"draw_variates: antithetic variates come in pairs, not {k} samples")
