@@ -27,7 +27,8 @@ the robust metric), with the release perturbation sigmas:
     rotations only Monte-Carlo noise is left, which shrinks with more samples.
 
     .venv/bin/python benchmarks/bench_labels.py [--meshes duck bunny ...] [--grasps 100]
-        [--reference 10000] [--flip-samples 100] [--fixed samples:grip_draws:variates ...]
+        [--reference 10000] [--flip-samples 100] [--seed 1]
+        [--fixed samples:grip_draws:variates ...]
         [--sequential min:max:confidence:grip_draws[:variates] ...]
 """
 
@@ -86,6 +87,8 @@ def main() -> None:
                         help="most samples of the reference")
     parser.add_argument("--flip-samples", type=int, default=100,
                         help="perturbations per label in the pyramid-rotation flip test")
+    parser.add_argument("--seed", type=int, default=1,
+                        help="seed of the settings' streams (the reference keeps its own)")
     parser.add_argument("--fixed", nargs="*", default=[],
                         help="extra fixed settings to try, as samples:grip_draws:variates")
     parser.add_argument("--sequential", nargs="*", default=[],
@@ -113,7 +116,8 @@ def main() -> None:
             grip_draws=int(grip), variates=variates[0] if variates else q.variates)
 
     print(f"meshes {' '.join(args.meshes)}, {args.grasps} grasps each, reference "
-          f"{args.reference} samples, threshold {q.label_threshold}, one core, load avg "
+          f"{args.reference} samples, settings' seed {args.seed}, threshold "
+          f"{q.label_threshold}, one core, load avg "
           f"{os.getloadavg()[0]:.2f}")
     truth, decided, floor, ref_samples = [], [], [], []
     results, flips = {name: [] for name in settings}, {"before": [], "after": []}
@@ -130,7 +134,7 @@ def main() -> None:
         for label, setting in settings.items():
             start = time.perf_counter()
             out = robust_labels(caster, grasps.centers, grasps.axes, com, setting, *physics[1:],
-                                np.random.default_rng(1))
+                                np.random.default_rng(args.seed))
             seconds = time.perf_counter() - start
             z = ndtri(0.5 + 0.5 * setting.confidence)
             covers = np.abs(out.robust - ref.robust) <= z * np.hypot(out.std_err, ref.std_err)

@@ -483,7 +483,9 @@ def test_sobol_points_of_a_grasp_depend_on_it_alone_and_are_balanced():
     from datagen.quality import draw_variates, variate_streams
 
     seeds = np.random.SeedSequence(12).spawn(4)
-    streams = lambda index: variate_streams([np.random.default_rng(seeds[i]) for i in index], "sobol")  # noqa: E731
+    def streams(index):
+        return variate_streams([np.random.default_rng(seeds[i]) for i in index], "sobol")
+
     all_normals, all_uniforms = draw_variates(streams([0, 1, 2, 3]), 64, "sobol")
     # Grasp 2 alone, and in two rounds of 24 + 40: the same points, bit for bit.
     alone = streams([2])
@@ -497,7 +499,8 @@ def test_sobol_points_of_a_grasp_depend_on_it_alone_and_are_balanced():
 
     for coordinates in (ndtr(all_normals), all_uniforms):
         cells = np.sort(np.floor(coordinates * 64).astype(int), axis=1)
-        np.testing.assert_array_equal(cells, np.broadcast_to(np.arange(64)[None, :, None], cells.shape))
+        np.testing.assert_array_equal(cells, np.broadcast_to(np.arange(64)[None, :, None],
+                                                             cells.shape))
     assert np.isfinite(all_normals).all()
 
 
@@ -508,8 +511,9 @@ def test_variates_keep_the_robust_mean(cube_grasps, variates):
     caster, centers, axes = cube_grasps
     plain = QualityConfig(sampling="fixed", num_samples=1000, grip_draws=1, label_threshold=0.02)
     other = dataclasses.replace(plain, variates=variates)
-    a = robust_labels(caster, centers, axes, np.zeros(3), plain, 0.05, 0.01, np.random.default_rng(8))
-    b = robust_labels(caster, centers, axes, np.zeros(3), other, 0.05, 0.01, np.random.default_rng(9))
+    a, b = (robust_labels(caster, centers, axes, np.zeros(3), setting, 0.05, 0.01,
+                          np.random.default_rng(seed))
+            for setting, seed in ((plain, 8), (other, 9)))
     assert np.all(np.abs(a.robust - b.robust) <= 5.0 * np.hypot(a.std_err, b.std_err) + 1e-12)
     assert np.count_nonzero(a.robust) >= 6
 
