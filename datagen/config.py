@@ -124,8 +124,9 @@ class QualityConfig:
     grip_draws: int = 4
     # Where each perturbation's standard variates come from: "random" (independent draws of the
     # grasp's own stream), "antithetic" (pairs, the second the mirror of the first: normals
-    # negated, uniforms 1 - u; rounds hold whole pairs) or "sobol" (a scrambled Sobol sequence per
-    # grasp, scrambled from the grasp's own stream). All three give the same expected mean.
+    # negated, uniforms 1 - u; rounds hold whole pairs; error over pairs) or "sobol" (a Sobol
+    # sequence per grasp, scrambled from the grasp's own stream; the independent-draw error,
+    # which overstates its error). All three estimate the same mean.
     variates: str = "random"  # "random" | "antithetic" | "sobol"
     # The friction pyramid's rotation about each contact normal is arbitrary; "random" draws a
     # fresh one per perturbation sample so the robust mean integrates it out, "fixed" keeps

@@ -534,8 +534,11 @@ def robust_labels(
     draws grips), or at config.max_samples.
     config.variates (`draw_variates`): "antithetic" rounds every sample count up to an even one
     (whole pairs; evaluated and check-only draws pair among themselves) and takes the standard
-    error over pairs; "sobol" uses the independent-draw error, which ignores what the sequence's
-    balance gains (docs/performance.md measures the intervals' coverage).
+    error over pairs. "sobol" keeps the independent-draw error: the points of one sequence are
+    not independent, and its error can only be estimated from a few independent scramblings,
+    whose t quantile (3.18 instead of 1.96 for four) would cost more than the points gain; the
+    independent-draw error overstates Sobol's (its variance by about 1.5x here), so the interval
+    is conservative (docs/performance.md measures its coverage).
     rng : one Generator per grasp (a build keys each by its grasp, `stage_rng`), or one Generator
     that `grasp_streams` splits. Every grasp draws from its own stream, so its samples, its
     stopping round and its label depend on it alone: not on which other grasps are labelled in
