@@ -1,6 +1,6 @@
 """End-to-end `datagen build` throughput at Dex-Net 2.0 settings, with the time split by stage.
 
-Default settings: sequential robust labels (25 to 400 samples), 50 images per stable pose,
+Default settings: sequential robust labels (32 to 256 samples, Sobol variates), 50 images per stable pose,
 96 -> 32 crops, 100 grasps per object (`--config configs/dexnet2.yaml` for fixed 25 samples).
 Prints datapoints/s for the whole build (wall clock, all workers), the per-stage
 CPU seconds summed over objects, and the peak memory of the main process and of one worker, so

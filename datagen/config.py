@@ -119,9 +119,12 @@ class QualityConfig:
     # num_samples (Dex-Net 2.0: 25).
     sampling: str = "sequential"  # "sequential" | "fixed"
     num_samples: int = 25  # perturbations per robust label with sampling: fixed
-    min_samples: int = 25  # first round (and round size) of sequential sampling
-    max_samples: int = 400  # sequential sampling stops here whatever the interval
-    confidence: float = 0.95  # two-sided confidence of the sequential stopping interval
+    # The sequential defaults are the best measured on 600 grasps against a 10,000-sample
+    # reference (docs/performance.md, "Label accuracy and its cost"): with Sobol variates,
+    # whose independent-draw interval is conservative, a nominal 80% interval mislabels 1.5-1.8%.
+    min_samples: int = 32  # first round (and round size) of sequential sampling
+    max_samples: int = 256  # sequential sampling stops here whatever the interval
+    confidence: float = 0.8  # two-sided confidence of the sequential stopping interval
     # Perturbations drawn per evaluated sample: each evaluated sample's Ferrari-Canny hull comes
     # with grip_draws - 1 draws whose contacts are only checked (does the grasp grip at all?),
     # which estimate the grip probability for a fraction of the cost; 1: plain Monte-Carlo.
@@ -131,7 +134,7 @@ class QualityConfig:
     # negated, uniforms 1 - u; rounds hold whole pairs; error over pairs) or "sobol" (a Sobol
     # sequence per grasp, scrambled from the grasp's own stream; the independent-draw error,
     # which overstates its error). All three estimate the same mean.
-    variates: str = "random"  # "random" | "antithetic" | "sobol"
+    variates: str = "sobol"  # "random" | "antithetic" | "sobol"
     # The friction pyramid's rotation about each contact normal is arbitrary; "random" draws a
     # fresh one per perturbation sample so the robust mean integrates it out, "fixed" keeps
     # Dex-Net's single frame.

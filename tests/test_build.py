@@ -52,12 +52,14 @@ def test_every_field_present_with_equal_lengths(reference):
     assert rows["depth_ims"].shape[1:] == (32, 32)
     np.testing.assert_array_equal(rows["label"], rows["robust_quality"] > 0.002)
     assert np.all(rows["robust_quality"][~rows["collision_free"]] == 0)
-    # Sequential labels (the default): rounds of 25 up to 400 samples for every labelled grasp;
-    # colliding rows carry no standard error, like their robust quality.
+    # Sequential labels (the default): rounds of min_samples up to max_samples for every labelled
+    # grasp; colliding rows carry no standard error, like their robust quality.
     free = rows["collision_free"]
     samples = rows["robust_samples"][free]
-    assert np.all(samples % 25 == 0) and samples.min() >= 25 and samples.max() <= 400
-    assert samples.max() > 25  # some grasps lie near the threshold and draw more
+    q = from_dict(SMALL).quality
+    assert np.all(samples % q.min_samples == 0) and samples.min() >= q.min_samples
+    assert samples.max() <= q.max_samples
+    assert samples.max() > q.min_samples  # some grasps lie near the threshold and draw more
     assert np.all(rows["robust_std_err"][~free] == 0) and np.all(rows["robust_std_err"] >= 0)
     assert np.all(rows["grasp_depth"] > 0.5) and np.all(rows["grasp_depth"] < 0.8)
     np.testing.assert_allclose(rows["hand_pose"][:, 2], rows["grasp_depth"])

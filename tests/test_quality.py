@@ -368,7 +368,8 @@ def test_jaw_stops_at_the_grasp_centre_on_a_thin_plate():
 
 
 def _sequential(**values):
-    base = dict(sampling="sequential", min_samples=10, max_samples=80, confidence=0.95)
+    base = dict(sampling="sequential", min_samples=10, max_samples=80, confidence=0.95,
+                variates="random")  # the by-hand stream checks below redraw independent variates
     base.update(values)
     return QualityConfig(**base)
 
