@@ -156,3 +156,39 @@ def test_cost_grows_with_the_crop_area(size):
     with torch.no_grad():
         out = build_model("improved", size).eval()(torch.randn(3, 1, size, size), torch.randn(3, 1))
     assert out.shape == (3, 2) and torch.isfinite(out).all()
+
+
+def _random_batchnorm_statistics(model: nn.Module, generator: torch.Generator) -> None:
+    """Give every BatchNorm2d running statistics and an affine map far from the identity, so
+    that folding them has something to fold."""
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                m.running_mean.copy_(torch.randn(m.num_features, generator=generator) * 0.5)
+                m.running_var.copy_(torch.rand(m.num_features, generator=generator) * 2 + 0.1)
+                m.weight.copy_(torch.rand(m.num_features, generator=generator) + 0.5)
+                m.bias.copy_(torch.randn(m.num_features, generator=generator) * 0.2)
+
+
+@pytest.mark.parametrize("arch", ["gqcnn2", "improved"])
+def test_folded_batchnorm_computes_the_same_function(arch):
+    from train.models import fold_batchnorm
+
+    generator = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    model = build_model(arch, 32)
+    _random_batchnorm_statistics(model, generator)
+    model.train()  # folding must work from a training-mode network and leave it as it was
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    folded = fold_batchnorm(model)
+    assert model.training and not folded.training
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in folded.modules())
+    assert sum(isinstance(m, nn.BatchNorm2d) for m in model.modules()) == (0 if arch == "gqcnn2" else 7)
+    image, z = torch.randn(16, 1, 32, 32, generator=generator), torch.randn(16, 1, generator=generator)
+    model.eval()
+    with torch.no_grad():
+        expected, got = model(image, z), folded(image, z)
+        assert torch.allclose(got, expected, rtol=1e-5, atol=1e-5)
+        assert torch.allclose(torch.softmax(got, 1), torch.softmax(expected, 1), atol=1e-5)
+    # the original's weights are untouched, so its checkpoint is the one it always was
+    assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())

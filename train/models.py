@@ -174,3 +174,29 @@ def describe(model: nn.Module, size: int) -> dict:
         h.remove()
     return {"params": sum(p.numel() for p in model.parameters()),
             "flops": sum(r[3] for r in rows), "layers": rows}
+
+
+def fold_batchnorm(model: nn.Module) -> nn.Module:
+    """A copy of `model` in eval mode with every BatchNorm2d that follows a Conv2d folded into
+    that convolution (w' = w * g / sqrt(var + eps), b' = (b - mean) * g / sqrt(var + eps) + beta)
+    and replaced by an identity: the same function with one pass less over each feature map.
+
+    The copy is for inference only (its BatchNorm no longer learns statistics); the original
+    and its checkpoint are untouched. A network without BatchNorm (GQ-CNN 2.0) comes back as an
+    eval-mode copy of itself.
+    """
+    import copy
+
+    folded = copy.deepcopy(model).eval()
+    for parent in folded.modules():
+        children = list(parent.named_children())
+        for (_, conv), (bn_name, bn) in zip(children, children[1:]):
+            if not (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d)):
+                continue
+            with torch.no_grad():
+                scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+                bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
+                conv.weight.mul_(scale.reshape(-1, 1, 1, 1))
+                conv.bias = nn.Parameter((bias - bn.running_mean) * scale + bn.bias)
+            setattr(parent, bn_name, nn.Identity())
+    return folded
