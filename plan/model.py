@@ -9,7 +9,7 @@ planning crop is cut exactly as a training crop was (datagen.crops.crop_grasps).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +42,18 @@ class PlanningModel:
     build: BuildConfig
     data: Path
     device: torch.device
+    # plan/inference.py paths built so far, by name (an export is made once per model)
+    paths: dict = field(default_factory=dict, repr=False)
+
+    def inference(self, path: str = "eager"):
+        """The network's forward pass by inference path `path` (plan/inference.py
+        INFERENCE_PATHS, BatchNorm folded), built on first use: an InferencePath whose note says
+        why it runs eager instead, if it must."""
+        from plan.inference import inference_network
+
+        if path not in self.paths:
+            self.paths[path] = inference_network(self.network, path, self.out_size)
+        return self.paths[path]
 
     @property
     def max_width(self) -> float:
@@ -56,23 +68,28 @@ class PlanningModel:
         return planning_crops(depth, intr, grasps, self.max_width, self.crop_size, self.out_size)
 
     @torch.no_grad()
-    def predict(self, images: np.ndarray, z: np.ndarray, batch_size: int = 256) -> np.ndarray:
-        """(n,) probability of a robust grasp for crops (n, S, S) and z (n,) in metres."""
+    def predict(self, images: np.ndarray, z: np.ndarray, batch_size: int = 256,
+                inference: str | None = None) -> np.ndarray:
+        """(n,) probability of a robust grasp for crops (n, S, S) and z (n,) in metres; by the
+        network as loaded, or by inference path `inference` (see `inference`)."""
+        forward = self.network if inference is None else self.inference(inference).forward
         out = []
         for start in range(0, len(z), batch_size):
             depth = torch.from_numpy(np.ascontiguousarray(images[start:start + batch_size]))
             zt = torch.from_numpy(np.ascontiguousarray(z[start:start + batch_size]))
             image, zn = network_inputs(depth.to(self.device), zt.to(self.device), self.norm)
             image = image.contiguous(memory_format=torch.channels_last)
-            logits = self.network(image, zn).float()
+            logits = forward(image, zn).float()
             out.append(torch.softmax(logits, dim=1)[:, 1].cpu().numpy())
         return np.concatenate(out) if out else np.zeros(0, dtype=np.float32)
 
-    def scorer(self, depth: np.ndarray, intr: np.ndarray, batch_size: int = 256):
-        """score(grasps) -> (n,) for one image, for the policies in plan/policy.py."""
+    def scorer(self, depth: np.ndarray, intr: np.ndarray, batch_size: int = 256,
+               inference: str | None = None):
+        """score(grasps) -> (n,) for one image, for the policies in plan/policy.py; the network
+        runs by inference path `inference` (None: as loaded, eager float32)."""
         def score(grasps: ImageGrasps) -> np.ndarray:
             images, z = self.crops(depth, intr, grasps)
-            return self.predict(images, z, batch_size)
+            return self.predict(images, z, batch_size, inference)
         return score
 
     def training_object_ids(self) -> set[int]:
