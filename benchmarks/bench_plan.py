@@ -1,11 +1,16 @@
-"""Planning speed: seconds per `cem` plan and GQ-CNN evaluations per second, per architecture.
+"""Planning speed: seconds per `cem` and per `fast` plan and GQ-CNN evaluations per second.
 
-Run: .venv/bin/python benchmarks/bench_plan.py [--scenes 5] [--model runs/RUN]
+Run: .venv/bin/python benchmarks/bench_plan.py [--scenes 5] [--model runs/RUN] [--rounds 3]
 Renders --scenes bundled meshes resting on the table from datagen cameras (600x600), then per
 architecture (untrained weights: speed does not depend on them; --model adds that run's network)
-prints network evaluations/s (crop + forward, batches of 256) and the median seconds of a full
-Dex-Net 2.0 cem plan (sampler, 250 seeds + 3 x 50 mixture draws = up to 400 evaluations) with
-its split into sampling, crops, network and mixture fitting.
+prints network evaluations/s (crop + forward, batches of 256) and, for each planner, the median
+seconds of a full plan with its split into crops, network and the rest (sampler, mixture fits):
+- cem: today's Dex-Net 2.0 cem (250 seeds + 3 x 50 mixture draws = up to 400 evaluations),
+  eager float32, no segmask;
+- fast: the `fast` policy (100 seeds + 2 x 50 draws, draws kept on the object's mask, the best
+  of all scored) with its inference path (config fast_inference, "auto"), given the mask.
+The planners take turns on each scene, --rounds times (the median over scenes and rounds), so a
+change in the machine's load reaches both alike and their ratio holds on any machine.
 """
 
 from __future__ import annotations
@@ -21,11 +26,11 @@ from datagen.config import BuildConfig, RenderConfig
 from datagen.ingest import prepare_mesh
 from datagen.poses import stable_poses
 from datagen.raycast import MeshRaycaster
-from datagen.render import render_depth, sample_cameras
+from datagen.render import render_depth, sample_cameras, table_depth
 from plan.config import PlanConfig
 from plan.grasps import sample_image_grasps
 from plan.model import PlanningModel, load_planning_model
-from plan.policy import plan_grasp
+from plan.policy import POLICIES, plan_grasp
 from train.models import build_model
 
 MESHES = ("duck.obj", "bunny.obj", "mug.obj", "random_003.obj", "can.stl", "jenga.obj",
@@ -33,7 +38,8 @@ MESHES = ("duck.obj", "bunny.obj", "mug.obj", "random_003.obj", "can.stl", "jeng
 
 
 def scenes(count: int):
-    """(depth (600, 600), intrinsics (4,)) of `count` bundled meshes in their likeliest pose."""
+    """(depth (600, 600), intrinsics (4,), object mask (600, 600) bool) of `count` bundled
+    meshes in their likeliest pose."""
     out = []
     cams, intrs, offsets = sample_cameras(np.random.default_rng(0), count, RenderConfig())
     for i, name in enumerate(MESHES[:count]):
@@ -43,7 +49,8 @@ def scenes(count: int):
         cam[:2, 3] -= offsets[i]
         depth = render_depth(MeshRaycaster.from_trimesh(obj.mesh), transforms[0], cam, intrs[i],
                              600, 600, bounds=obj.mesh.bounds)
-        out.append((depth, intrs[i]))
+        table = table_depth(cam[None], intrs[i][None], 600, 600)[0]
+        out.append((depth, intrs[i], depth < table - 1e-4))
     return out
 
 
@@ -55,13 +62,13 @@ def untrained(arch: str, **options) -> PlanningModel:
                          device=torch.device("cpu"))
 
 
-def timed_score(model: PlanningModel, depth, intr, clock: dict):
+def timed_score(model: PlanningModel, depth, intr, clock: dict, inference: str | None):
     def score(grasps):
         t = time.perf_counter()
         images, z = model.crops(depth, intr, grasps)
         clock["crops"] += time.perf_counter() - t
         t = time.perf_counter()
-        q = model.predict(images, z, 256)
+        q = model.predict(images, z, 256, inference)
         clock["network"] += time.perf_counter() - t
         return q
     return score
@@ -70,6 +77,7 @@ def timed_score(model: PlanningModel, depth, intr, clock: dict):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=5)
+    parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--model", help="also time this run's network")
     args = parser.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
@@ -79,38 +87,48 @@ def main():
               "improved": untrained("improved")}
     if args.model:
         models[f"run {args.model}"] = load_planning_model(args.model)
-    depth, intr = views[0]
+    depth, intr, _ = views[0]
     candidates, _ = sample_image_grasps(depth, intr, 250, config.sampler, 0.05,
                                         np.random.default_rng(0))
     sampler_s = []
-    for d, k in views:
+    for d, k, _ in views:
         t = time.perf_counter()
         sample_image_grasps(d, k, 250, config.sampler, 0.05, np.random.default_rng(0))
         sampler_s.append(time.perf_counter() - t)
     print(f"sampler: median {np.median(sampler_s):.3f} s for up to 250 antipodal candidates")
+    # planner: (policy, inference path or None for the network as loaded, pass the mask)
+    planners = {"cem": ("cem", None, False),
+                "fast": ("fast", POLICIES["fast"].inference(config), True)}
     for name, model in models.items():
-        model.predict(*model.crops(depth, intr, candidates))  # warm-up
-        times = []
-        for _ in range(3):
-            t = time.perf_counter()
-            model.predict(*model.crops(depth, intr, candidates))
-            times.append(time.perf_counter() - t)
-        rate = len(candidates) / min(times)
-        plans, splits = [], []
-        for d, k in views:
-            clock = {"crops": 0.0, "network": 0.0}
-            plan = plan_grasp(d, k, timed_score(model, d, k, clock), config, 0.05,
-                              np.random.default_rng(0), policy="cem")
-            plans.append(plan)
-            splits.append(clock)
-        seconds = np.array([p.seconds for p in plans])
-        evals = np.array([p.evaluations for p in plans])
-        net = np.array([c["network"] for c in splits])
-        crops = np.array([c["crops"] for c in splits])
-        print(f"{name:<14} {rate:7.0f} evaluations/s | cem plan: median {np.median(seconds):.3f} s "
-              f"(min {seconds.min():.3f}, max {seconds.max():.3f}), {evals.mean():.0f} evaluations; "
-              f"network {np.median(net):.3f} s, crops {np.median(crops):.3f} s, sampler + mixture "
-              f"{np.median(seconds - net - crops):.3f} s")
+        rates = {}
+        for planner, (_, inference, _) in planners.items():
+            model.predict(*model.crops(depth, intr, candidates), 256, inference)  # warm-up
+            times = []
+            for _ in range(3):
+                t = time.perf_counter()
+                model.predict(*model.crops(depth, intr, candidates), 256, inference)
+                times.append(time.perf_counter() - t)
+            rates[planner] = len(candidates) / min(times)
+        rows = {planner: [] for planner in planners}
+        for _ in range(args.rounds):
+            for d, k, mask in views:
+                for planner, (policy, inference, masked) in planners.items():
+                    clock = {"crops": 0.0, "network": 0.0}
+                    plan = plan_grasp(d, k, timed_score(model, d, k, clock, inference), config,
+                                      0.05, np.random.default_rng(0),
+                                      mask if masked else None, policy=policy)
+                    rows[planner].append((plan.seconds, plan.evaluations, clock["network"],
+                                          clock["crops"]))
+        cem_median = np.median([r[0] for r in rows["cem"]])
+        for planner, (_, inference, _) in planners.items():
+            seconds, evals, net, crops = (np.array(c) for c in zip(*rows[planner]))
+            path = model.inference(inference).path if inference else "eager (as loaded)"
+            print(f"{name:<14} {planner:<5} [{path}] {rates[planner]:6.0f} evaluations/s | plan: "
+                  f"median {np.median(seconds):.3f} s (min {seconds.min():.3f}, max "
+                  f"{seconds.max():.3f}), {evals.mean():.0f} evaluations; network "
+                  f"{np.median(net):.3f} s, crops {np.median(crops):.3f} s, rest "
+                  f"{np.median(seconds - net - crops):.3f} s; {cem_median / np.median(seconds):.2f}x "
+                  "cem's speed", flush=True)
 
 
 if __name__ == "__main__":

@@ -75,8 +75,11 @@ def _grasp(args: argparse.Namespace) -> int:
     segmask = read_segmask(args.segmask, depth.shape) if args.segmask else None
     model = load_planning_model(args.model, args.device)
     depth = inpaint(depth, config.inpaint_rescale)
-    plan = plan_grasp(depth, intr, model.scorer(depth, intr, config.batch_size), config,
-                      model.max_width, np.random.default_rng(config.seed), segmask)
+    inference = POLICIES[config.policy].inference(config)
+    plan = plan_grasp(depth, intr, model.scorer(depth, intr, config.batch_size, inference),
+                      config, model.max_width, np.random.default_rng(config.seed), segmask)
+    if model.inference(inference).note:
+        print(f"plan grasp: {model.inference(inference).note}", file=sys.stderr)
     if args.out:
         from plan.draw import save_grasp_picture
 
@@ -109,7 +112,7 @@ def _scene(args: argparse.Namespace) -> int:
     from datagen.ingest import MeshRejected, prepare_mesh
     from datagen.poses import stable_poses
     from datagen.raycast import MeshRaycaster
-    from plan.evaluate import EvalError, render_scene
+    from plan.evaluate import EvalError, object_mask, render_scene
     from plan.images import write_intrinsics
 
     config = BuildConfig()
@@ -129,11 +132,7 @@ def _scene(args: argparse.Namespace) -> int:
     np.save(out / "depth.npy", scene.depth)
     cv2.imwrite(str(out / "depth.png"), np.round(scene.depth * 1000).astype(np.uint16))
     write_intrinsics(out / "camera.intr", scene.intr, scene.depth.shape)
-    # The object's pixels: nearer than the table plane at that pixel.
-    from datagen.render import table_depth
-
-    table = table_depth(scene.camera_pose[None], scene.intr[None], *scene.depth.shape)[0]
-    mask = (scene.depth < table - 1e-4).astype(np.uint8) * 255
+    mask = object_mask(scene).astype(np.uint8) * 255  # the object's pixels, as plan eval's
     cv2.imwrite(str(out / "segmask.png"), mask)
     print(f"wrote {out}/depth.npy (metres), depth.png (mm), camera.intr, segmask.png: "
           f"{obj.name} in stable pose {scene.pose_index}")
@@ -163,6 +162,8 @@ def _eval(args: argparse.Namespace) -> int:
         print(f"{name:<9} {100 * s['success_rate']:7.1f}% {100 * s['ci95'][0]:6.1f}-"
               f"{100 * s['ci95'][1]:5.1f}%  {s['mean_robust_quality']:9.5f} "
               f"{s['mean_seconds']:8.3f} {s['mean_network_evaluations']:9.1f}")
+    for note in report["notes"]:
+        print(f"plan eval: {note}", file=sys.stderr)
     print(f"wrote {Path(args.out) / 'eval.json'} and {Path(args.out) / 'grid.png'}")
     return 0
 

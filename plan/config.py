@@ -15,7 +15,9 @@ from typing import Any
 
 from datagen.config import (Rule, above, at_least, check_rules, integer_at_least,
                             load_yaml_config, one_of)
-from plan.policy import POLICIES
+from plan.grasps import WIDTH_DEPTHS
+from plan.inference import INFERENCE_CHOICES
+from plan.policy import FINAL_CHOICES, POLICIES
 
 
 @dataclass
@@ -33,6 +35,10 @@ class SamplerConfig:
     max_depth_offset: float = 0.04  # metres beyond the surface, the deepest grasp depth
     depth_window: int = 1  # pixels: the surface depth is the minimum within this of the centre
     max_edge_pixels: int = 3000  # more edges are subsampled at random (the pair test is m x m)
+    # the depth at which the opening in pixels bounds edge pairs: "image", the nearest depth in
+    # the whole image (Dex-Net 2.0 here before); "object", the nearest depth inside the segmask
+    # + min_depth_offset (gqcnn's sampler; the image's without a segmask)
+    width_depth: str = "image"
 
 
 @dataclass
@@ -44,6 +50,18 @@ class CEMConfig:
     gmm_component_frac: float = 0.4  # mixture components per elite grasp
     gmm_reg_covar: float = 0.01  # added to each covariance diagonal (normalised features)
     gmm_em_iters: int = 50  # EM iterations per fit (it stops earlier once converged)
+    # with a segmask, a mixture draw whose centre is off it is drawn again, up to this many times
+    # a round (gqcnn: 100); 0 keeps every draw
+    segmask_tries: int = 0
+    # the grasp returned: "last" the best of the last draw (Dex-Net 2.0); "elite" the best of
+    # every grasp scored, seeds and draws of all rounds
+    final_choice: str = "last"
+
+
+def _fast_cem() -> CEMConfig:
+    # the `fast` policy: 100 seeds and two refits (200 evaluations, half of cem's), draws kept on
+    # the segmask, the best grasp of all scored returned (docs/planning.md has the measurements)
+    return CEMConfig(num_seed_samples=100, num_iters=2, segmask_tries=100, final_choice="elite")
 
 
 @dataclass
@@ -55,6 +73,11 @@ class PlanConfig:
     inpaint_rescale: float = 0.5  # holes are inpainted on the image shrunk by this factor
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     cem: CEMConfig = field(default_factory=CEMConfig)
+    # the network's inference path for every policy but `fast` (plan/inference.py): eager |
+    # channels_last | bf16 | compile | onnxruntime | openvino | openvino_bf16 | auto
+    inference: str = "eager"
+    fast: CEMConfig = field(default_factory=_fast_cem)  # the `fast` policy's cross-entropy method
+    fast_inference: str = "auto"  # the `fast` policy's inference path (auto: the fastest here)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -67,6 +90,7 @@ class EvalConfig:
     oracle_samples: int = 25  # perturbations per candidate when the oracle ranks them
     oracle_candidates: int = 250  # antipodal candidates the oracle chooses from
     grid_trials: int = 8  # trials (rows) drawn in grid.png
+    segmask: bool = False  # pass each policy (and the oracle) the object's rendered mask
     plan: PlanConfig = field(default_factory=PlanConfig)
 
     def to_dict(self) -> dict[str, Any]:
@@ -92,13 +116,21 @@ PLAN_RULES: dict[str, Rule] = {
     "sampler.min_depth_offset": at_least(0),
     "sampler.depth_window": integer_at_least(0),
     "sampler.max_edge_pixels": integer_at_least(2),
+    "sampler.width_depth": one_of(WIDTH_DEPTHS),
     "cem.num_seed_samples": integer_at_least(2),
     "cem.num_iters": integer_at_least(0),
     "cem.num_gmm_samples": integer_at_least(1),
     "cem.elite_frac": _SHARE,
     "cem.gmm_component_frac": _SHARE,
     "cem.gmm_reg_covar": above(0),
+    "cem.segmask_tries": integer_at_least(0),
+    "cem.final_choice": one_of(FINAL_CHOICES),
+    "inference": one_of(INFERENCE_CHOICES),
+    "fast_inference": one_of(INFERENCE_CHOICES),
 }
+# the `fast` policy's section takes cem's rules
+PLAN_RULES.update({key.replace("cem.", "fast.", 1): rule for key, rule in list(PLAN_RULES.items())
+                   if key.startswith("cem.")})
 PLAN_ORDERED = (("sampler.min_depth_offset", "sampler.max_depth_offset", False),)
 # `plan eval` reads the planning keys under `plan:`
 EVAL_RULES: dict[str, Rule] = {

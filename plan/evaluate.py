@@ -142,6 +142,15 @@ def render_scene(mesh, caster: MeshRaycaster, transforms: np.ndarray, probs: np.
     return Scene(object_index, pose, cam, intrs[0], depth)
 
 
+def object_mask(scene: Scene) -> np.ndarray:
+    """bool (H, W): the scene's object pixels, nearer than the table plane at that pixel by
+    more than 0.1 mm (what a segmentation of a real image would give)."""
+    from datagen.render import table_depth
+
+    table = table_depth(scene.camera_pose[None], scene.intr[None], *scene.depth.shape)[0]
+    return scene.depth < table - 1e-4
+
+
 def trial_scene(trial: int, objects: list[HeldOutObject], model: PlanningModel,
                 seed: int) -> Scene:
     """The scene of trial `trial`: a function of (seed, trial) and the object list alone."""
@@ -187,6 +196,7 @@ def run_trial(trial: int, policies: list[str], objects: list[HeldOutObject],
     scene = trial_scene(trial, objects, model, config.seed)
     obj = objects[scene.object_index]
     threshold = model.label_threshold
+    segmask = object_mask(scene) if config.segmask else None
     records = []
     for name in policies:
         key = _policy_key(name)
@@ -197,14 +207,17 @@ def run_trial(trial: int, policies: list[str], objects: list[HeldOutObject],
         start = time.perf_counter()
         try:
             if name == ORACLE:
-                chosen, predicted, evaluations = _oracle(scene, obj, model, config, plan_rng)
+                chosen, predicted, evaluations = _oracle(scene, obj, model, config, plan_rng,
+                                                         segmask)
                 network_evaluations = 0
             else:
                 policy, count = planner_policy(name)
+                inference = POLICIES[policy].inference(config.plan)
                 plan = plan_grasp(scene.depth, scene.intr,
-                                  model.scorer(scene.depth, scene.intr, config.plan.batch_size),
-                                  config.plan, model.max_width, plan_rng, policy=policy,
-                                  num_candidates=count)
+                                  model.scorer(scene.depth, scene.intr, config.plan.batch_size,
+                                               inference),
+                                  config.plan, model.max_width, plan_rng, segmask,
+                                  policy=policy, num_candidates=count)
                 chosen, predicted = plan.grasps(), plan.quality
                 evaluations = network_evaluations = plan.evaluations
         except NoGraspFound:
@@ -229,10 +242,10 @@ def run_trial(trial: int, policies: list[str], objects: list[HeldOutObject],
 
 
 def _oracle(scene: Scene, obj: HeldOutObject, model: PlanningModel, config: EvalConfig,
-            rng: np.random.Generator):
+            rng: np.random.Generator, segmask: np.ndarray | None = None):
     """The candidate of best analytic robust quality (oracle_samples perturbations each)."""
     candidates, _ = sample_image_grasps(scene.depth, scene.intr, config.oracle_candidates,
-                                        config.plan.sampler, model.max_width, rng)
+                                        config.plan.sampler, model.max_width, rng, segmask)
     if len(candidates) == 0:
         raise NoGraspFound("no antipodal candidate")
     _, robust, _, _, _ = grasp_outcomes(candidates, scene, obj, model, config.oracle_samples, rng)
@@ -317,7 +330,9 @@ def evaluate_policies(model: PlanningModel, meshes: str | Path, trials: int, pol
     report = {"model": str(model.run), "arch": model.arch, "meshes": str(meshes),
               "objects": len(objects), "skipped": [{"name": n, "reason": r} for n, r in skipped],
               "trials": trials, "label_threshold": model.label_threshold,
-              "quality_samples": config.quality_samples, "policies": summarise(records, policies)}
+              "quality_samples": config.quality_samples, "policies": summarise(records, policies),
+              "inference": {name: path.path for name, path in model.paths.items()},
+              "notes": sorted({path.note for path in model.paths.values() if path.note})}
     (out / "eval.json").write_text(json.dumps(report, indent=2))
     draw_grid(out / "grid.png", records, policies, objects, model, config)
     return report

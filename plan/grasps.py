@@ -17,6 +17,9 @@ import numpy as np
 if TYPE_CHECKING:  # annotations only: plan/config.py reads plan/policy.py, which imports this
     from plan.config import SamplerConfig
 
+# sampler.width_depth: the depth at which the gripper opening bounds edge pairs (`opening_depth`)
+WIDTH_DEPTHS = ("image", "object")
+
 
 @dataclass
 class ImageGrasps:
@@ -129,7 +132,8 @@ def sample_image_grasps(depth: np.ndarray, intr: np.ndarray, num_samples: int,
     depth is the minimum depth within depth_window pixels of the centre plus U[min_depth_offset,
     max_depth_offset]. Edges must lie within max_dist_from_center of the image centre and
     min_dist_from_boundary from its border, and inside segmask (bool (H, W)) if given; beyond
-    max_edge_pixels of them a random subset is used.
+    max_edge_pixels of them a random subset is used. The opening in pixels that bounds a pair
+    is taken at `opening_depth` (sampler.width_depth).
 
     depth : (H, W) metres without holes (inpaint first); intr : (4,) fx, fy, cx, cy.
     Returns ImageGrasps (k <= num_samples) and contacts (k, 2, 2): the two edge pixels (row, col).
@@ -138,7 +142,7 @@ def sample_image_grasps(depth: np.ndarray, intr: np.ndarray, num_samples: int,
     empty = ImageGrasps.make(np.zeros((0, 2)), np.zeros(0), np.zeros(0)), np.zeros((0, 2, 2))
     if len(pixels) < 2 or num_samples < 1:
         return empty
-    max_px = max_width * float(intr[0]) / float(depth[depth > 0].min())
+    max_px = max_width * float(intr[0]) / opening_depth(depth, config, segmask)
     i, j = _antipodal_pairs(pixels, normals, max_px, np.cos(np.arctan(config.friction_coef)))
     if len(i) == 0:
         return empty
@@ -157,6 +161,18 @@ def sample_image_grasps(depth: np.ndarray, intr: np.ndarray, num_samples: int,
     kept = _spread_out(centers, unit, np.flatnonzero(fits & (surface > 0)), config, num_samples)
     grasps = ImageGrasps.make(centers[kept], angles[kept], depths[kept])
     return grasps, np.stack([p1[kept], p2[kept]], axis=1)
+
+
+def opening_depth(depth: np.ndarray, config: SamplerConfig,
+                  segmask: np.ndarray | None = None) -> float:
+    """Metres: the depth at which the gripper opening in pixels bounds the sampler's edge pairs.
+    width_depth "image": the nearest depth in the whole image; "object" (gqcnn's sampler): the
+    nearest depth inside segmask plus min_depth_offset, the shallowest grasp depth on the
+    object, so nearer clutter does not widen the pixel bound (the image's without a mask)."""
+    valid = depth > 0
+    if config.width_depth == "object" and segmask is not None and (valid & segmask).any():
+        return float(depth[valid & segmask].min()) + config.min_depth_offset
+    return float(depth[valid].min())
 
 
 def _sampled_edges(depth: np.ndarray, config: SamplerConfig, segmask: np.ndarray | None,

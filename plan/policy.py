@@ -136,14 +136,56 @@ def grasps_from_features(features: np.ndarray, shape: tuple[int, int]) -> ImageG
     return ImageGrasps.make(centers, np.arctan2(axis[:, 0], axis[:, 1]), np.maximum(depth, 1e-3))
 
 
+# cem.final_choice: "last", the best of the last draw (Dex-Net 2.0); "elite", the best scored
+FINAL_CHOICES = ("last", "elite")
+
+
+def on_segmask(grasps: ImageGrasps, segmask: np.ndarray) -> np.ndarray:
+    """(n,) bool: the grasp's centre, rounded to the nearest pixel, is inside the image and on a
+    nonzero pixel of segmask (H, W)."""
+    rows, cols = np.rint(grasps.centers[:, 0]), np.rint(grasps.centers[:, 1])
+    inside = (rows >= 0) & (rows < segmask.shape[0]) & (cols >= 0) & (cols < segmask.shape[1])
+    keep = np.zeros(len(grasps), dtype=bool)
+    keep[inside] = segmask[rows[inside].astype(int), cols[inside].astype(int)] != 0
+    return keep
+
+
+def draw_on_segmask(weights, means, covs, config: CEMConfig, mean: np.ndarray, std: np.ndarray,
+                    shape: tuple[int, int], segmask: np.ndarray | None,
+                    rng: np.random.Generator) -> ImageGrasps:
+    """num_gmm_samples grasps drawn from the mixture (normalised features, `mean` and `std`
+    undo it). With a segmask and segmask_tries > 0, draws whose centre is off the mask are
+    dropped and drawn again, up to segmask_tries batches in all (gqcnn's rejection), so fewer may
+    come back (none when the mixture has left the object)."""
+    def draw():
+        features = sample_gmm(weights, means, covs, config.num_gmm_samples, rng) * std + mean
+        return grasps_from_features(features, shape)
+
+    if segmask is None or config.segmask_tries == 0:
+        return draw()
+    kept, count = [], 0
+    for _ in range(config.segmask_tries):
+        grasps = draw()
+        grasps = grasps.subset(np.flatnonzero(on_segmask(grasps, segmask)))
+        kept.append(grasps.subset(np.arange(min(len(grasps), config.num_gmm_samples - count))))
+        count += len(kept[-1])
+        if count == config.num_gmm_samples:
+            break
+    return ImageGrasps.concat(kept)
+
+
 def cross_entropy(candidates: ImageGrasps, score: Score, intr: np.ndarray, max_width: float,
-                  shape: tuple[int, int], config: CEMConfig, rng: np.random.Generator):
+                  shape: tuple[int, int], config: CEMConfig, rng: np.random.Generator,
+                  segmask: np.ndarray | None = None):
     """Dex-Net 2.0's cross-entropy method: score the candidates, then num_iters times fit a
     Gaussian mixture to the elite_frac best (features normalised by the elite's mean and std;
-    ceil(gmm_component_frac * elites) components), draw num_gmm_samples grasps from it and score
-    them. Returns the best grasp of the last draw (ImageGrasps of 1), its score, grasps scored."""
+    ceil(gmm_component_frac * elites) components), draw num_gmm_samples grasps from it (on the
+    segmask, `draw_on_segmask`) and score them. Returns the best grasp of the last draw
+    (final_choice "last"; the last round that drew any) or of all scored (final_choice
+    "elite"), as ImageGrasps of 1, its score, and the number of grasps scored."""
     grasps, q = candidates, score(candidates)
     evaluations = len(grasps)
+    scored, scores = [grasps], [q]
     for _ in range(config.num_iters):
         num_elite = max(1, int(np.ceil(config.elite_frac * len(grasps))))
         elite = grasps.subset(np.argsort(-q, kind="stable")[:num_elite])
@@ -153,10 +195,15 @@ def cross_entropy(candidates: ImageGrasps, score: Score, intr: np.ndarray, max_w
         k = int(np.ceil(config.gmm_component_frac * num_elite))
         weights, means, covs = fit_gmm((features - mean) / std, k, config.gmm_reg_covar, rng,
                                        config.gmm_em_iters)
-        draws = sample_gmm(weights, means, covs, config.num_gmm_samples, rng) * std + mean
-        grasps = grasps_from_features(draws, shape)
-        q = score(grasps)
+        draws = draw_on_segmask(weights, means, covs, config, mean, std, shape, segmask, rng)
+        if len(draws) == 0:
+            break  # every draw fell off the object: the last round's grasps stand
+        grasps, q = draws, score(draws)
         evaluations += len(grasps)
+        scored.append(grasps)
+        scores.append(q)
+    if config.final_choice == "elite":
+        grasps, q = ImageGrasps.concat(scored), np.concatenate(scores)
     best = int(np.argmax(q))
     return grasps.subset([best]), float(q[best]), evaluations
 
@@ -166,12 +213,14 @@ def cross_entropy(candidates: ImageGrasps, score: Score, intr: np.ndarray, max_w
 @dataclass(frozen=True)
 class Candidates:
     """What a policy chooses from: the antipodal candidates on one depth image, with the
-    image's intrinsics (4,), its (H, W) and the gripper opening in metres."""
+    image's intrinsics (4,), its (H, W), the gripper opening in metres and the object's mask
+    (bool (H, W)) where one was given."""
 
     grasps: ImageGrasps
     intr: np.ndarray
     shape: tuple[int, int]
     max_width: float
+    segmask: np.ndarray | None = None
 
 
 class Choice(NamedTuple):
@@ -201,26 +250,43 @@ def cem_policy(candidates: Candidates, score: Score, config: PlanConfig,
                rng: np.random.Generator) -> Choice:
     """Dex-Net 2.0's cross-entropy method seeded with the candidates (`cross_entropy`)."""
     return Choice(*cross_entropy(candidates.grasps, score, candidates.intr, candidates.max_width,
-                                 candidates.shape, config.cem, rng))
+                                 candidates.shape, config.cem, rng, candidates.segmask))
+
+
+def fast_policy(candidates: Candidates, score: Score, config: PlanConfig,
+                rng: np.random.Generator) -> Choice:
+    """The cross-entropy method with the `fast` section's settings (half of cem's evaluations,
+    draws kept on the segmask, the best of all scored returned); its network runs by
+    config.fast_inference (bfloat16 where the CPU has it: Policy.inference)."""
+    return Choice(*cross_entropy(candidates.grasps, score, candidates.intr, candidates.max_width,
+                                 candidates.shape, config.fast, rng, candidates.segmask))
 
 
 def rank_samples(config: PlanConfig) -> int:
     return config.rank_samples
 
 
+def config_inference(config: PlanConfig) -> str:
+    return config.inference
+
+
 @dataclass(frozen=True)
 class Policy:
     """choose(candidates, score, config, rng) -> Choice; samples(config): the antipodal
-    candidates drawn for it when `plan_grasp` is not given a number."""
+    candidates drawn for it when `plan_grasp` is not given a number; inference(config): the
+    inference path (plan/inference.py) of the network its `score` runs."""
 
     choose: Callable[[Candidates, Score, PlanConfig, np.random.Generator], Choice]
     samples: Callable[[PlanConfig], int] = rank_samples
+    inference: Callable[[PlanConfig], str] = config_inference
 
 
 POLICIES: dict[str, Policy] = {
     "cem": Policy(cem_policy, samples=lambda config: config.cem.num_seed_samples),
     "rank": Policy(rank_policy),
     "random": Policy(random_policy),
+    "fast": Policy(fast_policy, samples=lambda config: config.fast.num_seed_samples,
+                   inference=lambda config: config.fast_inference),
 }
 
 
@@ -245,7 +311,7 @@ def plan_grasp(depth: np.ndarray, intr: np.ndarray, score: Score, config: PlanCo
         raise NoGraspFound("no antipodal pair on the image's depth edges; check the depth units "
                            "(metres), the segmentation mask, or lower sampler.depth_grad_thresh.")
     chosen, quality, evaluations = POLICIES[policy].choose(
-        Candidates(candidates, intr, depth.shape, max_width), score, config, rng)
+        Candidates(candidates, intr, depth.shape, max_width, segmask), score, config, rng)
     centers, axes = camera_grasps(chosen, intr)
     return PlannedGrasp(
         policy=policy, center=(float(chosen.centers[0, 0]), float(chosen.centers[0, 1])),

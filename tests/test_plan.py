@@ -229,3 +229,78 @@ def test_depth_and_mask_inputs(tmp_path):
     cv2.imwrite(str(tmp_path / "zero.png"), np.zeros((60, 80), np.uint8))
     with pytest.raises(InputError, match="every pixel is 0"):
         read_segmask(tmp_path / "zero.png", (60, 80))
+
+
+def _box_mask(depth):
+    return depth < np.median(depth) - 0.005
+
+
+def _cem_on_box(box_scene, **cem):
+    """cem on the box scene with its mask, scored by a function that prefers grasps ever further
+    right (larger column), which pulls the mixture off the object; returns the choice and every
+    grasp scored after the seeds."""
+    from plan.policy import Candidates, cem_policy
+
+    _, _, _, _, intr, depth = box_scene
+    mask = _box_mask(depth)
+    config = PlanConfig()
+    for key, value in cem.items():
+        setattr(config.cem, key, value)
+    candidates, _ = sample_image_grasps(depth, intr, 100, config.sampler, GRIPPER.max_width,
+                                        np.random.default_rng(0), mask)
+    scored = []
+
+    def score(grasps):
+        scored.append(grasps)
+        return 1.0 / (1.0 + np.exp(-(grasps.centers[:, 1] - 300.0) / 5.0))
+
+    choice = cem_policy(Candidates(candidates, intr, depth.shape, GRIPPER.max_width, mask),
+                        score, config, np.random.default_rng(1))
+    return choice, ImageGrasps.concat(scored[1:]), scored, mask
+
+
+def test_cem_rejects_mixture_draws_off_the_segmask(box_scene):
+    from plan.policy import on_segmask
+
+    _, drawn, _, mask = _cem_on_box(box_scene, segmask_tries=0)
+    assert not on_segmask(drawn, mask).all()  # the score pulls draws off the box
+    for final_choice in ("last", "elite"):
+        choice, drawn, _, mask = _cem_on_box(box_scene, segmask_tries=100,
+                                             final_choice=final_choice)
+        assert len(drawn) > 0 and on_segmask(drawn, mask).all()
+        assert on_segmask(choice.grasp, mask).all()
+
+
+def test_on_segmask_rounds_centres_and_treats_outside_as_off():
+    from plan.policy import on_segmask
+
+    mask = np.zeros((10, 10), dtype=bool)
+    mask[4:6, 4:6] = True
+    grasps = ImageGrasps.make([[4.4, 5.4], [3.6, 4.0], [3.4, 4.0], [-1, 5], [5, 12]], np.zeros(5),
+                              np.ones(5))
+    assert on_segmask(grasps, mask).tolist() == [True, True, False, False, False]
+
+
+def test_cem_final_choice_last_or_elite(box_scene):
+    choice, _, scored, _ = _cem_on_box(box_scene, final_choice="last")
+    last = scored[-1]
+    q_last = 1.0 / (1.0 + np.exp(-(last.centers[:, 1] - 300.0) / 5.0))
+    assert choice.quality == q_last.max()
+    choice, _, scored, _ = _cem_on_box(box_scene, final_choice="elite")
+    everything = ImageGrasps.concat(scored)
+    q_all = 1.0 / (1.0 + np.exp(-(everything.centers[:, 1] - 300.0) / 5.0))
+    assert choice.quality == q_all.max()
+    assert choice.evaluations == len(everything)
+
+
+def test_opening_depth_is_the_objects_with_width_depth_object():
+    from plan.config import SamplerConfig
+    from plan.grasps import opening_depth
+
+    depth = np.full((60, 60), 0.70)
+    depth[20:30, 20:30] = 0.65  # the object
+    depth[40:50, 40:50] = 0.50  # clutter, nearer than the object
+    mask = depth == 0.65
+    assert opening_depth(depth, SamplerConfig(width_depth="image"), mask) == 0.50
+    assert opening_depth(depth, SamplerConfig(width_depth="object"), mask) == 0.65 + 0.005
+    assert opening_depth(depth, SamplerConfig(width_depth="object"), None) == 0.50

@@ -13,6 +13,7 @@ from datagen.raycast import MeshRaycaster
 from datagen.render import render_depth, sample_cameras
 from plan.cli import main as plan_main
 from plan.evaluate import EvalError, load_heldout, parse_policies, wilson_interval
+from plan.grasps import ImageGrasps
 from plan.images import write_intrinsics
 from train.cli import main as train_main
 from train_fixtures import make_rows, one_torch_thread, write_shards
@@ -219,3 +220,43 @@ def test_missing_files_are_the_projects_errors(run, scene, meshes, tmp_path, cap
     picture = tmp_path / "new" / "grasp.png"
     assert plan_main([*grasp, "--policy", "random", "--out", str(picture)]) == 0
     assert picture.stat().st_size > 10_000
+
+
+def test_plan_eval_with_the_segmask_keeps_fast_and_cem_draws_on_the_object(run, meshes,
+                                                                            tmp_path, capsys):
+    """segmask: true renders each trial's object mask and passes it; with segmask_tries the
+    mixture draws off it are rejected, so every planned centre is on the object."""
+    from plan.config import load_eval_config
+    from plan.evaluate import load_heldout, object_mask, trial_scene
+    from plan.model import load_planning_model
+    from plan.policy import on_segmask
+
+    config = tmp_path / "eval.yaml"
+    config.write_text("oracle_candidates: 30\ngrid_trials: 1\nsegmask: true\n"
+                      "plan: {cem: {num_seed_samples: 30, num_gmm_samples: 20, segmask_tries: 100},"
+                      " fast: {num_seed_samples: 20, num_gmm_samples: 10},"
+                      " sampler: {width_depth: object}}\n")
+    out = tmp_path / "eval"
+    assert plan_main(["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "4",
+                      "--policy", "fast,cem,oracle", "--out", str(out), "--config", str(config),
+                      "--quality-samples", "10", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["policies"]["fast"]["mean_network_evaluations"] <= 20 + 2 * 10
+    model = load_planning_model(run, "cpu")
+    objects, _ = load_heldout(meshes, model)
+    seed = load_eval_config(config).seed
+    records = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    planned = [r for r in records if r["planned"] and r["policy"] in ("fast", "cem")]
+    assert planned
+    for r in planned:
+        mask = object_mask(trial_scene(r["trial"], objects, model, seed))
+        grasp = ImageGrasps.make([r["center"]], [r["angle"]], [r["depth"]])
+        assert on_segmask(grasp, mask).all()
+
+
+def test_plan_grasp_fast_policy(run, scene, capsys):
+    assert plan_main(["grasp", "--model", str(run), "--depth", str(scene / "depth.npy"),
+                      "--intr", str(scene / "camera.intr"), "--segmask", str(scene / "mask.npy"),
+                      "--policy", "fast", "--json"]) == 0
+    plan = json.loads(capsys.readouterr().out)
+    assert plan["policy"] == "fast" and 0 < plan["evaluations"] <= 100 + 2 * 50
