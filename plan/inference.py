@@ -10,9 +10,10 @@ convolutions (train.models.fold_batchnorm):
   emulated (slow) elsewhere. Probabilities move by about 1e-3 (bfloat16 keeps 8 bits).
 - compile: `torch.compile` of the channels_last network (the first batch of each size compiles).
 - onnxruntime: the network exported to ONNX, run by ONNX Runtime (pip install onnxruntime;
-  the `fast` extra).
-- openvino: the network converted by OpenVINO, float32 (pip install openvino).
+  the `onnx` extra).
+- openvino: the network converted by OpenVINO, float32 (pip install openvino; the `fast` extra).
 - openvino_bf16: the same with OpenVINO's bfloat16 precision hint (its default on AMX CPUs).
+- auto: the fastest of these this machine has (`best_path`; the `fast` policy's default).
 
 A path whose package is missing, or bf16 on a CPU without bfloat16 support, falls back to eager
 with a note (`InferencePath.note`) that says what to install; nothing fails for want of it.
@@ -61,17 +62,21 @@ def bf16_supported() -> bool:
 
 def best_path(device: torch.device) -> tuple[str, str | None]:
     """The path "auto" runs, and a note where it is not the fastest measured
-    (docs/performance.md, "Grasp planning"): bf16 on a CPU with native bfloat16, else ONNX
-    Runtime where it is installed, else eager; on a GPU, eager (cuDNN)."""
+    (docs/performance.md, "Grasp planning"): OpenVINO (bfloat16 on a CPU with native bfloat16,
+    else float32) where it is installed, else PyTorch bf16 on such a CPU, else ONNX Runtime
+    where installed, else eager; on a GPU, eager (cuDNN)."""
     if device.type != "cpu":
         return "eager", None
+    has = {name: importlib.util.find_spec(name) is not None for name in ("openvino", "onnxruntime")}
+    if has["openvino"]:
+        return ("openvino_bf16" if bf16_supported() else "openvino"), None
+    missing = ("inference auto: openvino is not installed, so the network runs in PyTorch "
+               "({}); pip install 'graspforge[fast]' for OpenVINO, the fastest measured.")
     if bf16_supported():
-        return "bf16", None
-    if importlib.util.find_spec("onnxruntime") is not None:
-        return "onnxruntime", None
-    return "eager", ("inference auto: no native bfloat16 on this CPU and onnxruntime is not "
-                     "installed, so the network runs in PyTorch (eager); pip install "
-                     "'graspforge[fast]' for ONNX Runtime.")
+        return "bf16", missing.format("bfloat16")
+    if has["onnxruntime"]:
+        return "onnxruntime", missing.replace("PyTorch ({})", "ONNX Runtime")
+    return "eager", missing.format("eager")
 
 
 def inference_network(network: torch.nn.Module, path: str = "eager",

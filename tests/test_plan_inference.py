@@ -72,15 +72,20 @@ def test_a_missing_package_runs_eager_with_a_note(path, monkeypatch):
         assert torch.allclose(built.forward(image, z), network(image, z), atol=1e-5)
 
 
-def test_auto_without_bfloat16_or_onnxruntime_is_eager_with_a_note(monkeypatch):
+@pytest.mark.parametrize("bf16", [True, False])
+def test_auto_falls_back_in_order_with_a_note(bf16, monkeypatch):
+    """openvino where installed; without it PyTorch bf16 on a bfloat16 CPU, else eager (with
+    onnxruntime also missing), with a note naming the extra."""
     import plan.inference
 
-    monkeypatch.setattr(plan.inference, "bf16_supported", lambda: False)
+    monkeypatch.setattr(plan.inference, "bf16_supported", lambda: bf16)
     real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *a: None if name == "onnxruntime" else real(name, *a))
-    built = inference_network(_network("gqcnn2"), "auto", 32)
-    assert built.asked == "auto" and built.path == "eager" and "graspforge[fast]" in built.note
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name in (
+        "openvino", "onnxruntime") else real(name, *a))
+    network = _network("gqcnn2")
+    built = inference_network(network, "auto", 32)
+    assert built.asked == "auto" and built.path == ("bf16" if bf16 else "eager")
+    assert "graspforge[fast]" in built.note
 
 
 def test_an_unknown_path_is_refused():
