@@ -1,4 +1,4 @@
-"""Grasping policies on one depth image: rank, cross-entropy method (Dex-Net 2.0), random.
+"""Grasping policies on one depth image: rank, cross-entropy method (Dex-Net 2.0), fast, random.
 
 A policy takes the antipodal candidates `sample_image_grasps` found on an image (`Candidates`), a
 `score` function (image grasps -> (n,) predicted probability of a robust grasp; a GQ-CNN, or an
