@@ -78,8 +78,9 @@ def _grasp(args: argparse.Namespace) -> int:
     inference = POLICIES[config.policy].inference(config)
     plan = plan_grasp(depth, intr, model.scorer(depth, intr, config.batch_size, inference),
                       config, model.max_width, np.random.default_rng(config.seed), segmask)
-    if model.inference(inference).note:
-        print(f"plan grasp: {model.inference(inference).note}", file=sys.stderr)
+    note = model.paths[inference].note if inference in model.paths else None
+    if note:
+        print(f"plan grasp: {note}", file=sys.stderr)
     if args.out:
         from plan.draw import save_grasp_picture
 

@@ -73,8 +73,9 @@ class PlanConfig:
     inpaint_rescale: float = 0.5  # holes are inpainted on the image shrunk by this factor
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     cem: CEMConfig = field(default_factory=CEMConfig)
-    # the network's inference path for every policy but `fast` (plan/inference.py): eager |
-    # channels_last | bf16 | compile | onnxruntime | openvino | openvino_bf16 | auto
+    # the network's inference path for every policy but `fast` (plan/inference.py): eager (the
+    # network as loaded) | channels_last | bf16 | compile | onnxruntime | openvino |
+    # openvino_bf16 | auto
     inference: str = "eager"
     fast: CEMConfig = field(default_factory=_fast_cem)  # the `fast` policy's cross-entropy method
     fast_inference: str = "auto"  # the `fast` policy's inference path (auto: the fastest here)

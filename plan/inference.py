@@ -37,8 +37,9 @@ INFERENCE_PATHS = ("eager", "channels_last", "bf16", "compile", "onnxruntime", "
                    "openvino_bf16")
 # what a config may name: a path, or "auto", the fastest path this machine has (`best_path`)
 INFERENCE_CHOICES = INFERENCE_PATHS + ("auto",)
-# path -> the pip package it needs
+# path -> the pip package it needs; package -> graspforge's extra that installs it
 PACKAGES = {"onnxruntime": "onnxruntime", "openvino": "openvino", "openvino_bf16": "openvino"}
+EXTRAS = {"onnxruntime": "onnx", "openvino": "fast"}
 
 
 @dataclass
@@ -94,7 +95,8 @@ def inference_network(network: torch.nn.Module, path: str = "eager",
     note = None
     if path in PACKAGES and importlib.util.find_spec(PACKAGES[path]) is None:
         note = (f"inference {path}: the {PACKAGES[path]} package is not installed, so the network "
-                f"runs in PyTorch (eager); pip install '{PACKAGES[path]}' (or graspforge[fast]).")
+                f"runs in PyTorch (eager); pip install '{PACKAGES[path]}' (or "
+                f"graspforge[{EXTRAS[PACKAGES[path]]}]).")
     elif path in PACKAGES and device.type != "cpu":
         note = f"inference {path}: CPU only, so the network runs in PyTorch (eager) on {device}."
     elif path in ("bf16", "openvino_bf16") and device.type == "cpu" and not bf16_supported():

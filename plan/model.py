@@ -71,8 +71,10 @@ class PlanningModel:
     def predict(self, images: np.ndarray, z: np.ndarray, batch_size: int = 256,
                 inference: str | None = None) -> np.ndarray:
         """(n,) probability of a robust grasp for crops (n, S, S) and z (n,) in metres; by the
-        network as loaded, or by inference path `inference` (see `inference`)."""
-        forward = self.network if inference is None else self.inference(inference).forward
+        network as loaded (inference None or "eager": unfolded, so that today's plans stay
+        bit for bit what they were), or by inference path `inference` (see `inference`)."""
+        loaded = inference in (None, "eager")
+        forward = self.network if loaded else self.inference(inference).forward
         out = []
         for start in range(0, len(z), batch_size):
             depth = torch.from_numpy(np.ascontiguousarray(images[start:start + batch_size]))
@@ -86,7 +88,7 @@ class PlanningModel:
     def scorer(self, depth: np.ndarray, intr: np.ndarray, batch_size: int = 256,
                inference: str | None = None):
         """score(grasps) -> (n,) for one image, for the policies in plan/policy.py; the network
-        runs by inference path `inference` (None: as loaded, eager float32)."""
+        runs by inference path `inference` (None or "eager": as loaded, float32)."""
         def score(grasps: ImageGrasps) -> np.ndarray:
             images, z = self.crops(depth, intr, grasps)
             return self.predict(images, z, batch_size, inference)

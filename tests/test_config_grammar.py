@@ -48,8 +48,11 @@ PLAN_BAD = {
     "sampler.min_depth_offset": -0.005, "sampler.depth_window": -1,
     "sampler.max_edge_pixels": 1, "cem.num_seed_samples": 1, "cem.num_iters": -1,
     "cem.num_gmm_samples": 0, "cem.elite_frac": 0.0, "cem.gmm_component_frac": 1.5,
-    "cem.gmm_reg_covar": 0.0,
+    "cem.gmm_reg_covar": 0.0, "cem.segmask_tries": -1, "cem.final_choice": "first",
+    "sampler.width_depth": "table", "inference": "tensorrt", "fast_inference": "gpu",
 }
+PLAN_BAD.update({key.replace("cem.", "fast.", 1): value for key, value in list(PLAN_BAD.items())
+                 if key.startswith("cem.")})  # the fast policy's section takes cem's rules
 EVAL_BAD = {"seed": -2, "quality_samples": 0, "oracle_samples": 0, "oracle_candidates": 0}
 
 

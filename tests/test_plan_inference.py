@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from plan.inference import INFERENCE_PATHS, PACKAGES, bf16_supported, inference_network
+from plan.inference import EXTRAS, INFERENCE_PATHS, PACKAGES, bf16_supported, inference_network
 from train.models import build_model
 from train_fixtures import one_torch_thread
 
@@ -31,7 +31,7 @@ def _network(arch):
 
 def _skip_reason(path):
     if path in PACKAGES and importlib.util.find_spec(PACKAGES[path]) is None:
-        return f"{PACKAGES[path]} is not installed (optional: graspforge[fast])"
+        return f"{PACKAGES[path]} is not installed (optional: graspforge[{EXTRAS[PACKAGES[path]]}])"
     if path in ("bf16", "openvino_bf16") and not bf16_supported():
         return "this CPU has no native bfloat16"
     if path == "compile":
