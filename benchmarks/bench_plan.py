@@ -1,6 +1,7 @@
 """Planning speed: seconds per `cem` and per `fast` plan and GQ-CNN evaluations per second.
 
 Run: .venv/bin/python benchmarks/bench_plan.py [--scenes 5] [--model runs/RUN] [--rounds 3]
+     [--archs gqcnn2,gqcnn2+pool,improved] [--paths eager,bf16,...]
 Renders --scenes bundled meshes resting on the table from datagen cameras (600x600), then per
 architecture (untrained weights: speed does not depend on them; --model adds that run's network)
 prints network evaluations/s (crop + forward, batches of 256) and, for each planner, the median
@@ -9,7 +10,8 @@ seconds of a full plan with its split into crops, network and the rest (sampler,
   eager float32, no segmask;
 - fast: the `fast` policy (100 seeds + 2 x 50 draws, draws kept on the object's mask, the best
   of all scored) with its inference path (config fast_inference, "auto"), given the mask.
-The planners take turns on each scene, --rounds times (the median over scenes and rounds), so a
+--paths adds the `fast` policy with each of those inference paths (plan/inference.py), for
+the table of paths x networks. The planners take turns on each scene, --rounds times (the median over scenes and rounds), so a
 change in the machine's load reaches both alike and their ratio holds on any machine.
 """
 
@@ -79,12 +81,15 @@ def main():
     parser.add_argument("--scenes", type=int, default=5)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--model", help="also time this run's network")
+    parser.add_argument("--archs", default="gqcnn2,gqcnn2+pool,improved")
+    parser.add_argument("--paths", default="", help="also time fast with these inference paths")
     args = parser.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     config = PlanConfig()
     views = scenes(args.scenes)
     models = {"gqcnn2": untrained("gqcnn2"), "gqcnn2+pool": untrained("gqcnn2", gqcnn2_second_pool=True),
               "improved": untrained("improved")}
+    models = {name: models[name] for name in args.archs.split(",") if name}
     if args.model:
         models[f"run {args.model}"] = load_planning_model(args.model)
     depth, intr, _ = views[0]
@@ -99,6 +104,8 @@ def main():
     # planner: (policy, inference path or None for the network as loaded, pass the mask)
     planners = {"cem": ("cem", None, False),
                 "fast": ("fast", POLICIES["fast"].inference(config), True)}
+    for path in filter(None, args.paths.split(",")):
+        planners[f"fast:{path}"] = ("fast", path, True)
     for name, model in models.items():
         rates = {}
         for planner, (_, inference, _) in planners.items():
@@ -122,7 +129,8 @@ def main():
         cem_median = np.median([r[0] for r in rows["cem"]])
         for planner, (_, inference, _) in planners.items():
             seconds, evals, net, crops = (np.array(c) for c in zip(*rows[planner]))
-            path = model.inference(inference).path if inference else "eager (as loaded)"
+            path = (model.inference(inference).path if inference not in (None, "eager")
+                    else "eager (as loaded)")
             print(f"{name:<14} {planner:<5} [{path}] {rates[planner]:6.0f} evaluations/s | plan: "
                   f"median {np.median(seconds):.3f} s (min {seconds.min():.3f}, max "
                   f"{seconds.max():.3f}), {evals.mean():.0f} evaluations; network "
