@@ -134,8 +134,7 @@ def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
         return
 
     counts, object_start, shard_start = _row_ranges(out, manifest)
-    holders = {k: [i for i, n in enumerate(counts) if n and object_start[i] < shard_start[k + 1]
-                   and object_start[i + 1] > shard_start[k]] for k in damaged}
+    holders = {k: _holders(k, counts, object_start, shard_start) for k in damaged}
     indices = sorted(set().union(*holders.values()))
     _check_unchanged(out, manifest, meshes, config, indices)
     staged = {i: staging_file(out, i, object_id_for(meshes[i], config.ingest)) for i in indices}
@@ -166,6 +165,19 @@ def _repair_shards(out: Path, manifest: Manifest, meshes: list[Path], config: Bu
             staged[i].unlink(missing_ok=True)
 
 
+def _holders(k: int, counts: list[int], object_start: np.ndarray,
+             shard_start: np.ndarray) -> list[int]:
+    """The objects (indices into `counts`) whose rows shard k holds, in order."""
+    return [i for i, n in enumerate(counts)
+            if n and object_start[i] < shard_start[k + 1] and object_start[i + 1] > shard_start[k]]
+
+
+def _origins(manifest: Manifest, objects: list[int]) -> list[str]:
+    """The platform keys that computed the manifest's objects at `objects`, sorted."""
+    return sorted({manifest.objects[i].platform or "unrecorded" for i in objects
+                   if i < len(manifest.objects)})
+
+
 def _shard_block(k: int, holders: list[int], rows_of: dict, object_start: np.ndarray,
                  shard_start: np.ndarray, old: Path | None = None) -> dict[str, np.ndarray]:
     """The rows of shard k: each holder's slice of its rows in `rows_of`, or, for a holder not
@@ -188,8 +200,7 @@ def _refuse_other_bytes(out: Path, manifest: Manifest, files: list[str], objects
     """BuildError when rebuilt shards have other bytes than the manifest records, unless they
     were computed on another platform and `repair_platform` says to rewrite them here."""
     here = platform_key()
-    origins = sorted({manifest.objects[i].platform or "unrecorded" for i in objects
-                      if i < len(manifest.objects)})
+    origins = _origins(manifest, objects)
     names = ", ".join(files)
     if origins == [here]:
         raise BuildError(f"--out {out}: {names} rebuilt on the platform that built it with other "
@@ -222,22 +233,17 @@ def _repair_on_this_platform(out: Path, manifest: Manifest, indices: list[int], 
                              f"dataset holds {counts[i]}, so every shard after it would move; "
                              "build into a new --out folder.")
     rerun = set(indices)
-    shards = [k for k in range(len(manifest.shards))
-              if any(object_start[i] < shard_start[k + 1] and object_start[i + 1] > shard_start[k]
-                     for i in rerun)]
     here = platform_key()
-    for k in shards:
-        entry = manifest.shards[k]
-        holders = [i for i, n in enumerate(counts) if n and object_start[i] < shard_start[k + 1]
-                   and object_start[i + 1] > shard_start[k]]
+    for k, entry in enumerate(manifest.shards):
+        holders = _holders(k, counts, object_start, shard_start)
+        if rerun.isdisjoint(holders):
+            continue
         block = _shard_block(k, holders, {i: rows_of[i] for i in holders if i in rerun},
                              object_start, shard_start, old=out / entry.file)
         path, sha = _write_rebuilt(out, entry, block, config)
         if sha != entry.sha256:
-            origins = sorted({manifest.objects[i].platform or "unrecorded" for i in holders
-                              if i < len(manifest.objects)})
             entry.history.append({"sha256": entry.sha256, "bytes": entry.bytes,
-                                  "platform": ", ".join(origins)})
+                                  "platform": ", ".join(_origins(manifest, holders))})
             entry.sha256, entry.bytes = sha, path.stat().st_size
         os.replace(path, out / entry.file)
         run.shards_repaired.append(entry.file)

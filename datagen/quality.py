@@ -308,12 +308,12 @@ def draw_variates(rngs, k: int, variates: str = "random") -> tuple[np.ndarray, n
     the same distribution as two independent samples but errors that partly cancel. "sobol":
     the sequence's next k points, normals by the inverse normal CDF.
     """
-    n = len(rngs)
-    normals = np.empty((n, k, NORMALS_PER_SAMPLE))
-    uniforms = np.empty((n, k, UNIFORMS_PER_SAMPLE))
     if variates == "sobol":
         points = sobol_points(list(rngs), k)
         return ndtri(points[..., :NORMALS_PER_SAMPLE]), points[..., NORMALS_PER_SAMPLE:]
+    n = len(rngs)
+    normals = np.empty((n, k, NORMALS_PER_SAMPLE))
+    uniforms = np.empty((n, k, UNIFORMS_PER_SAMPLE))
     if variates == "antithetic":
         if k % 2:
             raise ValueError(f"draw_variates: antithetic variates come in pairs, not {k} samples")
@@ -338,8 +338,8 @@ def sample_perturbations(
     """num_samples (default config.num_samples) perturbed copies of n grasps, object frame.
 
     centers : (n, 3) metres, axes : (n, 3) unit, center_of_mass : (3,) metres; rng : one
-    Generator per grasp (`grasp_streams`), or one Generator whose draws are laid out as
-    draw_variates lays them out for a single stream.
+    Generator per grasp (`grasp_streams`; independent draws, as `draw_variates` "random"), or
+    one Generator for all n (its normals for all grasps, then its uniforms).
     Each sample draws grasp centre + N(0, sigma_grasp_trans^2 I), axis rotated by
     exp(N(0, sigma_grasp_rot^2 I)), an object pose (R, t) = (exp(N(0, sigma_obj_rot^2 I)),
     N(0, sigma_obj_trans^2 I)) about the centre of mass, applied to the grasp as its inverse

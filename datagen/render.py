@@ -58,12 +58,18 @@ def sample_cameras(rng: np.random.Generator, n: int, config: RenderConfig):
     return poses, intrinsics, offsets
 
 
-def table_depth(camera_poses: np.ndarray, intrinsics: np.ndarray, height: int, width: int):
+def table_depth(camera_poses: np.ndarray, intrinsics: np.ndarray, height: int, width: int,
+                region: tuple[int, int, int, int] | None = None):
     """Depth of the table plane z = 0 at every pixel (0 where a pixel's ray misses it).
 
     camera_poses : (n, 4, 4) camera-to-table; intrinsics : (n, 4) fx, fy, cx, cy.
-    Returns (n, height, width) float32 metres of camera-frame z.
+    region : (r0, r1, c0, c1), inclusive, to compute only that pixel rectangle; each of its
+    pixels gets the value the whole image gives it (the same float32 operations on the same
+    pixel indices).
+    Returns (n, height, width) float32 metres of camera-frame z, or (n, r1 - r0 + 1,
+    c1 - c0 + 1) for a region.
     """
+    r0, r1, c0, c1 = (0, height - 1, 0, width - 1) if region is None else region
     camera_poses = np.asarray(camera_poses, dtype=np.float64).reshape(-1, 4, 4)
     intrinsics = np.asarray(intrinsics, dtype=np.float64).reshape(-1, 4)
     fx, fy, cx, cy = (intrinsics[:, j, None].astype(np.float32) for j in range(4))
@@ -71,8 +77,8 @@ def table_depth(camera_poses: np.ndarray, intrinsics: np.ndarray, height: int, w
     cam_height = camera_poses[:, 2, 3, None, None].astype(np.float32)
     # A pixel's ray (u, v, 1) in the camera frame has table-frame z-slope R[2] . (u, v, 1);
     # with camera-frame z = 1 per unit of ray, the plane's hit parameter is its depth directly.
-    u = (np.arange(width, dtype=np.float32)[None, :] - cx) / fx * slope_x + slope_z
-    v = (np.arange(height, dtype=np.float32)[None, :] - cy) / fy * slope_y
+    u = (np.arange(c0, c1 + 1, dtype=np.float32)[None, :] - cx) / fx * slope_x + slope_z
+    v = (np.arange(r0, r1 + 1, dtype=np.float32)[None, :] - cy) / fy * slope_y
     slope = v[:, :, None] + u[:, None, :]
     with np.errstate(divide="ignore", invalid="ignore"):
         depth = np.divide(-cam_height, slope, out=slope)
@@ -112,21 +118,6 @@ def crop_region(centers: np.ndarray, radius: float, height: int, width: int):
     c0 = int(np.clip(np.floor(cols.min() - radius), 0, max(width - 2, 0)))
     c1 = int(np.clip(np.ceil(cols.max() + radius), min(1, width - 1), width - 1))
     return r0, r1, c0, c1
-
-
-def _table_block(camera_pose: np.ndarray, intrinsics: np.ndarray, r0: int, r1: int, c0: int,
-                 c1: int) -> np.ndarray:
-    """`table_depth` of one camera on the pixel rectangle rows r0..r1, cols c0..c1: the same
-    float32 operations on the same pixel indices, so the same values bit for bit."""
-    fx, fy, cx, cy = (np.float32(v) for v in intrinsics)
-    slope_x, slope_y, slope_z = (np.float32(v) for v in camera_pose[2, :3])
-    u = (np.arange(c0, c1 + 1, dtype=np.float32) - cx) / fx * slope_x + slope_z
-    v = (np.arange(r0, r1 + 1, dtype=np.float32) - cy) / fy * slope_y
-    slope = v[:, None] + u[None, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        depth = np.divide(-np.float32(camera_pose[2, 3]), slope, out=slope)
-    depth[~(depth > 0)] = 0.0
-    return depth
 
 
 def _object_rays(T_cam_obj: np.ndarray, intrinsics: np.ndarray, r0: int, r1: int, c0: int,
@@ -184,8 +175,8 @@ def render_depth_batch(
         for i, region in enumerate(regions):
             if region is not None:
                 r0, r1, c0, c1 = region
-                depth[i, r0:r1 + 1, c0:c1 + 1] = _table_block(camera_poses[i], intrinsics[i],
-                                                              *region)
+                depth[i, r0:r1 + 1, c0:c1 + 1] = table_depth(
+                    camera_poses[i], intrinsics[i], height, width, region)[0]
 
     origins, directions, spans, blocks = [], [], [], []
     for i in range(n):
