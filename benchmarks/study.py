@@ -156,6 +156,7 @@ class Study:
     claims: tuple[str, ...]
     wheel: str | None = None
     pybullet_meshes: str | None = None  # a `datagen meshes import pybullet` folder to copy
+    ledger: Path | None = None  # `--ledger`: results kept in the checkout (see import_ledger)
     measured: dict = field(default_factory=dict)
 
 
@@ -184,6 +185,11 @@ def design(b: Budget, claims: tuple[str, ...]) -> list[Cell]:
     for aug in ablation:  # 3: the cumulative augmentation ablation
         cells.append(Cell("3", {"aug": aug, "split": "image"},
                           seeds_of(b, data=main, arch="improved", aug=aug, split="image")))
+    noisy = replace(main, labels="fixed25")
+    for data in (noisy, main):  # 8: trained on fixed-25 or converged labels, scored on converged
+        cells.append(Cell("8", {"train_labels": data.labels}, seeds_of(
+            b, data=data, arch="improved", aug="none", split="object",
+            score_labels=main if data != main else None)))
     for share in (*b.sizes, 1.0):  # 6: training objects
         cells.append(Cell("6", {"train_share": share}, seeds_of(
             b, data=main, arch="improved", aug="all", split="object", train_share=share)))
@@ -191,11 +197,6 @@ def design(b: Budget, claims: tuple[str, ...]) -> list[Cell]:
     for data in (low, high):  # 7: input resolution
         cells.append(Cell("7", {"px": data.px}, seeds_of(b, data=data, arch="improved",
                                                          aug="none", split="object")))
-    noisy = replace(main, labels="fixed25")
-    for data in (noisy, main):  # 8: trained on fixed-25 or converged labels, scored on converged
-        cells.append(Cell("8", {"train_labels": data.labels}, seeds_of(
-            b, data=data, arch="improved", aug="none", split="object",
-            score_labels=main if data != main else None)))
     for data in (main, replace(main, onpolicy=True)):  # 9: the planner's own candidates
         cells.append(Cell("9", {"train_data": "onpolicy" if data.onpolicy else "mesh"},
                           [RunSpec(data=data, arch="gqcnn2", aug="none", split="object",
@@ -349,30 +350,31 @@ def study_steps(study: Study) -> list[Step]:
                           lambda: measure_plan_step(study, main),
                           (f"build-{main.name}", "meshes-heldout")))
     n_steps = frozen_run_steps(study, cells)
-    for run in runs:
+    trials = trials_per_object(study, len(models))
+    cost = study.measured.get("plan", {}).get("s_per_trial", 2.0)
+    plans = {run: i for i, run in enumerate(models)}
+    planners = set(planner_models(cells))
+    for run in runs:  # each run's plan evaluations right after it, while its model is here
         needs = (f"build-{run.data.name}", "measure-train") + (
             (f"build-{run.score_labels.name}",) if run.score_labels else ())
         estimate = n_steps / train_rate(study, run.arch, run.data.px) + eval_seconds(study, run)
         steps.append(Step(f"train-{run.name}", "train", estimate,
                           lambda r=run: train_step(study, r, freeze_run_steps(study, n_steps)),
                           needs, extra=run not in budgeted))
-    trials = trials_per_object(study, len(models))
-    cost = study.measured.get("plan", {}).get("s_per_trial", 2.0)
-    for i, run in enumerate(models):
-        policies = b.plan_policy + (",random,oracle" if i == 0 else "")
-        steps.append(Step(f"plan-{run.name}", "plan", trials * heldout_count(study) * cost,
-                          lambda r=run, p=policies: plan_step(study, r, trials, p),
-                          (f"train-{run.name}",) + (() if b.steps else ("measure-plan",))))
-    for run in planner_models(cells):
-        steps.append(Step(f"planner-{run.name}", "plan",
-                          6 * b.planner_trials * heldout_count(study) * cost,  # cem, oracle: ~6x
-                          lambda r=run: plan_step(study, r, b.planner_trials, b.planner_policies,
-                                                  tag="planner"),
-                          (f"train-{run.name}",) + (() if b.steps else ("measure-plan",)),
-                          extra=True))
+        trained = (f"train-{run.name}",) + (() if b.steps else ("measure-plan",))
+        if run in plans:
+            policies = b.plan_policy + (",random,oracle" if plans[run] == 0 else "")
+            steps.append(Step(f"plan-{run.name}", "plan", trials * heldout_count(study) * cost,
+                              lambda r=run, p=policies: plan_step(study, r, trials, p), trained))
+        if run in planners:
+            steps.append(Step(f"planner-{run.name}", "plan",
+                              6 * b.planner_trials * heldout_count(study) * cost,  # cem: ~6x
+                              lambda r=run: plan_step(study, r, b.planner_trials,
+                                                      b.planner_policies, tag="planner"),
+                              trained, extra=True))
     # Claim 9's runs and plans first (the planner's measure is wanted soonest); the sort is
     # stable, so every step still follows the steps it needs.
-    first = {f"{kind}-{r.name}" for r in planner_models(cells) for kind in ("train", "planner")}
+    first = {f"{kind}-{r.name}" for r in planners for kind in ("train", "planner")}
     steps.sort(key=lambda step: step.kind in ("train", "plan") and step.name not in first)
     steps.append(Step("report", "report", 30, lambda: report_step(study, cells, models),
                       tuple(s.name for s in steps)))
@@ -438,9 +440,83 @@ def print_plan(study: Study, steps: list[Step], show_done: bool = True) -> None:
 
 def write_step(study: Study, name: str, result: dict, seconds: float) -> None:
     from datagen.atomic import write_json_atomic
+    from datagen.machine import cpu_model
 
     write_json_atomic(step_file(study, name), {"step": name, "seconds": seconds,
-                                               "result": result})
+                                               "cpu": cpu_model(), "result": result})
+    if study.ledger:
+        record_in_ledger(study, name)
+
+
+# ---------------------------------------------------------------------------- the ledger
+# A study's results are small, its data and models are not: `--ledger DIR` keeps a copy of
+# every finished step's result in DIR (a folder of the checkout, committed), so that the study
+# goes on from another machine with an empty --work. There the meshes and datasets are made
+# again (each build's rows follow its meshes, config and seed: docs/pipeline.md), and every
+# other step the ledger holds counts as done, except a training run whose model a step not yet
+# in the ledger still needs (it trains again).
+
+REMADE = ("meshes-", "build-", "report")  # steps whose outputs are files the later steps read
+
+
+def record_in_ledger(study: Study, name: str) -> None:
+    from datagen.atomic import write_text_atomic
+
+    ledger = study.ledger
+    write_text_atomic(ledger / "steps" / f"{name}.json", step_file(study, name).read_text())
+    for extra in ("budget.json", "run-steps.json"):
+        if (study.work / extra).is_file():
+            write_text_atomic(ledger / extra, (study.work / extra).read_text())
+
+
+def import_ledger(study: Study) -> list[str]:
+    """Take as done the ledger's steps this work folder lacks (see above); return their names."""
+    ledger = study.ledger
+    held = {p.stem: p for p in sorted((ledger / "steps").glob("*.json"))}
+    if not held:
+        return []
+    (study.work / "steps").mkdir(parents=True, exist_ok=True)
+    frozen = ledger / "run-steps.json"
+    if frozen.is_file() and not (study.work / "run-steps.json").is_file():
+        (study.work / "run-steps.json").write_text(frozen.read_text())
+    taken = []
+
+    def take(name: str) -> None:
+        step_file(study, name).write_text(held[name].read_text())
+        taken.append(name)
+
+    for name in held:  # the measurements first: the plan's sizes follow them
+        if name.startswith("measure-") and not is_done(study, name):
+            take(name)
+    load_measured(study)
+    steps = study_steps(study)
+    users = {s.name: [t.name for t in steps if s.name in t.needs and t.kind != "report"]
+             for s in steps}
+    for step in steps:
+        name = step.name
+        if name not in held or is_done(study, name) or name.startswith(REMADE):
+            continue
+        if step.kind == "train" and not all(u in held or is_done(study, u)
+                                            for u in users[name]):
+            continue  # its model is still needed here: train it again
+        take(name)
+    return taken
+
+
+def check_build_against_ledger(study: Study, name: str) -> None:
+    """A dataset made again here should hold the ledger's rows; say so where it does not."""
+    mine = json.loads(step_file(study, name).read_text())["result"]
+    path = study.ledger / "steps" / f"{name}.json"
+    if not path.is_file():
+        return
+    theirs = json.loads(path.read_text())
+    keys = ("datapoints", "positives")
+    a = {k: mine["totals"].get(k) for k in keys}
+    b = {k: theirs["result"]["totals"].get(k) for k in keys}
+    if a != b:
+        print(f"[study] note: {name} here holds {a}, the ledger's ({theirs.get('cpu')}) "
+              f"{b}: ray hits or floating point differ between the CPUs in a few items; "
+              "the runs taken from the ledger were trained on its rows.", flush=True)
 
 
 def run_study(study: Study, max_steps: int | None = None) -> int:
@@ -460,8 +536,57 @@ def run_study(study: Study, max_steps: int | None = None) -> int:
         start = time.perf_counter()
         result = step.action()
         write_step(study, step.name, result, time.perf_counter() - start)
+        if study.ledger and step.kind == "build":
+            check_build_against_ledger(study, step.name)
+        if study.ledger and step.kind == "report":
+            copy_report_to_ledger(study)
         ran += 1
     return ran
+
+
+def complete_claims(study: Study, cells: list[Cell]) -> list[str]:
+    """The claims whose every run (and, for claim 5, every plan) is done: claim 4 reads claim
+    2's runs, claim 5 claims 1 and 2's plans."""
+    done = {c.claim for c in cells} - {c.claim for c in cells if not all(
+        is_done(study, f"train-{r.name}") for r in c.runs)}
+    if "2" in done and "4" in study.claims:
+        done.add("4")
+    models = plan_models(study.budget, cells, study.claims)
+    if "5" in study.claims and {"1", "2"} <= done and all(
+            is_done(study, f"plan-{r.name}") for r in models if r.train_share == 1.0):
+        done.add("5")
+    if "6" in done and not all(is_done(study, f"plan-{r.name}") for r in models
+                               if r.train_share != 1.0):
+        done.discard("6")
+    if "9" in done and not all(is_done(study, f"planner-{r.name}")
+                               for r in planner_models(cells)):
+        done.discard("9")
+    return sorted(done & set(study.claims))
+
+
+def partial_report(study: Study) -> list[str]:
+    """study.json and figures/ from the claims that are complete (`--report`)."""
+    from study_report import write_report
+
+    cells = design(study.budget, study.claims)
+    claims = complete_claims(study, cells)
+    kept = [c for c in cells if c.claim in claims or (c.claim == "2" and "4" in claims)]
+    models = [r for r in plan_models(study.budget, cells, study.claims)
+              if is_done(study, f"plan-{r.name}")]
+    write_report(study, kept, models, main_data(study.budget), complete=claims)
+    if study.ledger:
+        copy_report_to_ledger(study)
+    return claims
+
+
+def copy_report_to_ledger(study: Study) -> None:
+    import shutil
+
+    for name in ("study.json", "timings.json"):
+        shutil.copyfile(study.work / name, study.ledger / name)
+    (study.ledger / "figures").mkdir(exist_ok=True)
+    for figure in (study.work / "figures").glob("*.png"):
+        shutil.copyfile(figure, study.ledger / "figures" / figure.name)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -476,6 +601,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--wheel", help="pybullet wheel for `datagen meshes import --wheel`")
     parser.add_argument("--pybullet-meshes", help="a folder `datagen meshes import pybullet` "
                         "wrote, copied instead of importing (a machine without internet)")
+    parser.add_argument("--ledger", help="a folder (in the checkout, committed) that keeps a "
+                        "copy of every finished step's result; with an empty --work the study "
+                        "goes on from it on another machine, making only the data again")
+    parser.add_argument("--report", action="store_true", help="write study.json and the "
+                        "figures from the claims that are complete, run nothing")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     work = Path(args.work).resolve()
@@ -484,19 +614,35 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     claims = tuple(c.strip() for c in args.claims.split(",") if c.strip())
-    study = Study(work, BUDGETS[args.budget], claims, args.wheel, args.pybullet_meshes)
-    budget_file = work / "budget.json"
+    ledger = Path(args.ledger).resolve() if args.ledger else None
+    study = Study(work, BUDGETS[args.budget], claims, args.wheel, args.pybullet_meshes, ledger)
     recorded = json.loads(json.dumps({"budget": asdict(study.budget), "claims": list(claims)}))
-    if budget_file.is_file() and not extends(json.loads(budget_file.read_text()), recorded):
-        print(f"study: {work} holds a study with another --budget or --claims; give those or "
-              "another --work.", file=sys.stderr)
-        return 2
-    if args.status or args.dry_run:
+    for folder, flag in ((work, "--work"), (ledger, "--ledger")):
+        budget_file = folder / "budget.json" if folder else None
+        if budget_file and budget_file.is_file() and not extends(
+                json.loads(budget_file.read_text()), recorded):
+            print(f"study: {folder} holds a study with another --budget or --claims; give "
+                  f"those or another {flag}.", file=sys.stderr)
+            return 2
+    if args.dry_run:
         load_measured(study)
         print_plan(study, study_steps(study))
         return 0
     work.mkdir(parents=True, exist_ok=True)
-    budget_file.write_text(json.dumps(recorded))
+    (work / "budget.json").write_text(json.dumps(recorded))
+    if ledger:
+        ledger.mkdir(parents=True, exist_ok=True)
+        taken = import_ledger(study)
+        if taken:
+            print(f"[study] {len(taken)} steps taken from the ledger {ledger}", flush=True)
+    if args.status:
+        load_measured(study)
+        print_plan(study, study_steps(study))
+        return 0
+    if args.report:
+        claims_done = partial_report(study)
+        print(f"study: {work / 'study.json'} holds claims {', '.join(claims_done) or 'none'}")
+        return 0
     run_study(study, args.max_steps)
     load_measured(study)
     print_plan(study, study_steps(study), show_done=False)

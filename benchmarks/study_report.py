@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 
@@ -17,8 +18,22 @@ from study import PAPER, Study
 METRICS = ("accuracy", "auc", "ap", "ece")
 
 
+def _step_path(study: Study, name: str) -> Path:
+    """A step's result file: the work folder's, else (a partial report before the data is made
+    again on this machine) the ledger's."""
+    path = study.work / "steps" / f"{name}.json"
+    if not path.is_file() and study.ledger and (study.ledger / "steps" / path.name).is_file():
+        return study.ledger / "steps" / path.name
+    return path
+
+
 def _result(study: Study, name: str) -> dict:
-    return json.loads((study.work / "steps" / f"{name}.json").read_text())["result"]
+    return json.loads(_step_path(study, name).read_text())["result"]
+
+
+def _built(study: Study) -> list[str]:
+    folders = [study.work / "steps"] + ([study.ledger / "steps"] if study.ledger else [])
+    return sorted({p.stem for f in folders for p in f.glob("build-*.json")})
 
 
 def _stats(values: list[float]) -> dict:
@@ -110,7 +125,7 @@ def _calibration(study: Study, runs: list) -> list[dict]:
 def _planning(study: Study, models: list) -> list[dict]:
     rows = []
     for run in models:
-        step = study.work / "steps" / f"plan-{run.name}.json"
+        step = _step_path(study, f"plan-{run.name}")
         if not step.is_file():
             continue
         plan, train = json.loads(step.read_text())["result"], _result(study, f"train-{run.name}")
@@ -128,7 +143,7 @@ def _planner(study: Study, cells) -> list[dict]:
     rows = []
     for cell in cells:
         run = cell.runs[0]
-        step = study.work / "steps" / f"planner-{run.name}.json"
+        step = _step_path(study, f"planner-{run.name}")
         if cell.claim != "9" or not step.is_file():
             continue
         plan, train = json.loads(step.read_text())["result"], _result(study, f"train-{run.name}")
@@ -148,7 +163,9 @@ def _rank_correlation(x: list[float], y: list[float]) -> float | None:
     return float(np.corrcoef(rx, ry)[0, 1])
 
 
-def write_report(study: Study, cells, models, main_spec) -> dict:
+def write_report(study: Study, cells, models, main_spec, complete: list | None = None) -> dict:
+    """study.json and the figures from `cells` (all of the study's, or those of the claims in
+    `complete`, a partial report: benchmarks/study.py --report)."""
     tables: dict[str, list] = {}
     for cell in cells:
         tables.setdefault(cell.claim, []).append(_cell_row(study, cell))
@@ -158,9 +175,10 @@ def write_report(study: Study, cells, models, main_spec) -> dict:
     success = [p["policies"][policy]["success_rate"] for p in planning]
     report = {
         "budget": asdict(study.budget), "claims": list(study.claims),
-        "datasets": {p.stem[len("build-"):]: {k: v for k, v in json.loads(p.read_text())[
-            "result"].items() if k != "stage_seconds"}
-            for p in sorted((study.work / "steps").glob("build-*.json"))},
+        "complete_claims": list(study.claims) if complete is None else list(complete),
+        "datasets": {name[len("build-"):]: {k: v for k, v in _result(study, name).items()
+                                             if k != "stage_seconds"}
+                     for name in _built(study)},
         "meshes": {k: _result(study, f"meshes-{k}") for k in ("heldout", "train")},
         "steps_per_run": tables and next(iter(tables.values()))[0]["steps"],
         "tables": tables, "paper": PAPER, "differences": _differences(tables),
@@ -175,7 +193,7 @@ def write_report(study: Study, cells, models, main_spec) -> dict:
 
     report["figures"] = write_figures(study.work / "figures", tables, report, planning, policy)
     (study.work / "study.json").write_text(json.dumps(report, indent=1, default=float))
-    timings = {p.stem: json.loads(p.read_text())["seconds"]
+    timings = {p.stem: {k: json.loads(p.read_text()).get(k) for k in ("seconds", "cpu")}
                for p in sorted((study.work / "steps").glob("*.json"))}
     (study.work / "timings.json").write_text(json.dumps(timings, indent=1))
     return {"study": "study.json", "figures": sorted(report["figures"])}

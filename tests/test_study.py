@@ -5,6 +5,7 @@ kernels is asserted."""
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -30,7 +31,7 @@ def _study(work: Path, *extra: str, check: bool = True) -> subprocess.CompletedP
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory) -> Path:
     work = tmp_path_factory.mktemp("study") / "work"
-    _study(work)
+    _study(work, "--ledger", str(work.parent / "ledger"))
     return work
 
 
@@ -85,6 +86,31 @@ def test_a_killed_and_resumed_study_writes_the_same_json(finished, tmp_path):
     assert "left (~" in left
     _study(work)
     assert (json.loads((work / "study.json").read_text())
+            == json.loads((finished / "study.json").read_text()))
+
+
+def test_a_study_goes_on_from_its_ledger_on_an_empty_work_folder(finished, tmp_path):
+    ledger = tmp_path / "ledger"
+    shutil.copytree(finished.parent / "ledger", ledger)
+    assert (ledger / "study.json").is_file() and (ledger / "figures" / "calibration.png").is_file()
+    # the ledger lost one plan: the run it plans is trained again, every other run is taken
+    run = "improved-all-object-g8-i1-px32-default-s0"
+    (ledger / "steps" / f"plan-{run}.json").unlink()
+    (ledger / "study.json").unlink()
+    work = tmp_path / "work"
+    status = _study(work, "--ledger", str(ledger), "--status").stdout
+    left = {line.split()[0] for line in status.splitlines() if "left (~" in line}
+    assert {f"train-{run}", f"plan-{run}", "report"} <= left
+    assert not {name for name in left if name.startswith(("train-", "plan"))} - {
+        f"train-{run}", f"plan-{run}"}
+    partial = _study(work, "--ledger", str(ledger), "--report").stdout
+    assert "holds claims 8, 9" in partial  # claim 5 waits for the lost plan
+    report = json.loads((work / "study.json").read_text())
+    assert report["complete_claims"] == ["8", "9"] and set(report["tables"]) == {"8", "9"}
+    _study(work, "--ledger", str(ledger))  # makes the meshes and data again, trains one run
+    assert (json.loads((work / "study.json").read_text())
+            == json.loads((finished / "study.json").read_text()))
+    assert (json.loads((ledger / "study.json").read_text())
             == json.loads((finished / "study.json").read_text()))
 
 
