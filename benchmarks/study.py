@@ -63,6 +63,7 @@ class Budget:
     bundled: tuple[str, ...] = ()  # a subset of meshes/ (empty: all of it)
     heldout_bundled: tuple[str, ...] = ()  # held-out meshes taken from meshes/ (test budget)
     plan_policy: str = "rank50"
+    trials: int = 0  # > 0: plan eval trials per held-out object (else the measured share)
     max_trials_per_object: int = 4
     plan_share: float = 0.15  # share of the hours planning may take
     steps: int = 0  # > 0: fixed optimizer steps per run instead of the measured share
@@ -79,8 +80,11 @@ class Budget:
 BUDGETS = {
     # 2-core CPU, about 6 h in all: 12 grasps per object and 1 image per pose (Dex-Net: 100, 50)
     # so that the table runs see several epochs; rank50 plans (cem costs 5x as much).
+    # Sized by data, not by this machine's rates, so that its runs are the same wherever its
+    # ledger goes on: 4 epochs of the main training side a run (about 6 h in all where the CPU
+    # trains in bf16 with AMX, 3 to 4 times that in fp32 on AVX2) and 3 trials per object.
     "cpu": Budget("cpu", hours=6.0, grasps=12, images=1, res_images=1, pybullet=1015,
-                  synth=200),
+                  synth=200, epochs=4.0, trials=3),
     # the same study at Dex-Net 2.0's scale on a 16-core GPU machine: ~6.5 M rows of the main
     # dataset; claim 7's 64 px pair at 8 images per pose (the 64 px crops of 40 would not fit
     # the 64 GB disk), cem plans, 5 trials per object.
@@ -277,6 +281,8 @@ def trials_per_object(study: Study, models: int) -> int:
     cost = study.measured.get("plan", {}).get("s_per_trial", 2.0)
     if not models:
         return 0
+    if b.trials:
+        return b.trials
     fits = int(b.plan_share * b.hours * 3600 / (models * heldout_count(study) * cost))
     return int(np.clip(fits, 1, b.max_trials_per_object))
 
@@ -635,6 +641,9 @@ def main(argv: list[str] | None = None) -> int:
         taken = import_ledger(study)
         if taken:
             print(f"[study] {len(taken)} steps taken from the ledger {ledger}", flush=True)
+        for path in sorted((work / "steps").glob("*.json")):  # done before the ledger was named
+            if not (ledger / "steps" / path.name).is_file():
+                record_in_ledger(study, path.stem)
     if args.status:
         load_measured(study)
         print_plan(study, study_steps(study))

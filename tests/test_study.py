@@ -120,8 +120,11 @@ def test_plans_and_refusals(tmp_path):
                           env=ENV, cwd=REPO)
     assert plan.returncode == 0, plan.stderr
     assert "build-g12-i1-px32-default" in plan.stdout and "train-improved-sym+multz-image" in plan.stdout
+    # the cpu budget is sized by its data, not by a machine's rates: 4 epochs a run, 3 trials
+    assert "4.0 epochs of the main dataset's training side" in plan.stdout
+    assert "3 plan eval trials per held-out object" in plan.stdout
     hours = float(plan.stdout.split("estimated compute left: ")[1].split(" h")[0])
-    assert 4.5 < hours < 6.5  # the cpu budget is sized to about 6 h
+    assert hours > 1.0
     inside = _study(REPO / "runs" / "study", check=False)
     assert inside.returncode == 2 and "inside the checkout" in inside.stderr
     _study(tmp_path / "t", "--max-steps", "1")
