@@ -462,7 +462,8 @@ def write_step(study: Study, name: str, result: dict, seconds: float) -> None:
 # other step the ledger holds counts as done, except a training run whose model a step not yet
 # in the ledger still needs (it trains again).
 
-REMADE = ("meshes-", "build-", "report")  # steps whose outputs are files the later steps read
+REMADE = ("meshes-", "build-", "measure-", "report")  # files the later steps read; this
+# machine's rates (a measurement that sizes the study is taken from the ledger, above)
 
 
 def record_in_ledger(study: Study, name: str) -> None:
@@ -491,9 +492,11 @@ def import_ledger(study: Study) -> list[str]:
         step_file(study, name).write_text(held[name].read_text())
         taken.append(name)
 
-    for name in held:  # the measurements first: the plan's sizes follow them
-        if name.startswith("measure-") and not is_done(study, name):
-            take(name)
+    b = study.budget
+    sizing = {"measure-train": not (b.steps or b.epochs), "measure-plan": not b.trials}
+    for name, sizes in sizing.items():  # a measurement that sizes the study comes from the
+        if sizes and name in held and not is_done(study, name):  # ledger; else it is made
+            take(name)  # again here, for this machine's estimates
     load_measured(study)
     steps = study_steps(study)
     users = {s.name: [t.name for t in steps if s.name in t.needs and t.kind != "report"]
