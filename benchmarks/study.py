@@ -446,10 +446,12 @@ def print_plan(study: Study, steps: list[Step], show_done: bool = True) -> None:
 
 def write_step(study: Study, name: str, result: dict, seconds: float) -> None:
     from datagen.atomic import write_json_atomic
-    from datagen.machine import cpu_model
+    from datagen.machine import platform_record
 
+    cpu = platform_record()
     write_json_atomic(step_file(study, name), {"step": name, "seconds": seconds,
-                                               "cpu": cpu_model(), "result": result})
+                                               "cpu": f"{cpu['cpu']} ({cpu['simd']})",
+                                               "result": result})
     if study.ledger:
         record_in_ledger(study, name)
 

@@ -281,10 +281,12 @@ def _summary(report: dict) -> dict:
     n = max(report["n"], 1)
     out["positive_rate"] = (report["tp"] + report["fn"]) / n
     out["predicted_positive_rate"] = (report["tp"] + report["fp"]) / n
-    out["calibrated"] = {k: report["calibrated"][k] for k in ("ece", "loss", "accuracy")}
+    out["mean_probability"] = report["mean_probability"]
+    keys = ("ece", "loss", "accuracy", "mean_probability")
+    out["calibrated"] = {k: report["calibrated"][k] for k in keys}
     if "calibrated_held_out" in report:
         held = report["calibrated_held_out"]
-        out["calibrated_held_out"] = {k: held[k] for k in ("ece", "loss", "accuracy")}
+        out["calibrated_held_out"] = {k: held[k] for k in keys}
     if "final" in report:
         final = report["final"]
         out["final"] = {"accuracy": final["accuracy"], "auc": final["auc"], "ece": final["ece"],

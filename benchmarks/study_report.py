@@ -114,6 +114,11 @@ def _calibration(study: Study, runs: list) -> list[dict]:
                      "val_ece": r["val"]["ece"], "val_ece_T": r["val"]["calibrated"]["ece"],
                      "val_ece_T_held_out": r["val"].get("calibrated_held_out", {}).get("ece"),
                      "test_ece": r["test"]["ece"], "test_ece_T": r["test"]["calibrated"]["ece"],
+                     # calibration in the large (a floor of the ECE no temperature lowers)
+                     "test_bias": r["test"]["mean_probability"] - r["test"]["positive_rate"],
+                     "test_bias_T": (r["test"]["calibrated"]["mean_probability"]
+                                     - r["test"]["positive_rate"]),
+                     "val_bias": r["val"]["mean_probability"] - r["val"]["positive_rate"],
                      "val_positive_rate": r["val"]["positive_rate"],
                      "test_positive_rate": r["test"]["positive_rate"],
                      "test_predicted_positive_rate": r["test"]["predicted_positive_rate"],

@@ -76,3 +76,16 @@ def test_cross_fitted_temperature_is_scored_on_rows_it_was_not_fitted_on():
     assert held_out["temperatures"] == pytest.approx([3.0, 3.0], rel=0.08)
     raw_ece = expected_calibration_error(labels, probabilities(logits))
     assert held_out["ece"] < 0.3 * raw_ece
+
+
+def test_no_temperature_lowers_the_ece_below_calibration_in_the_large():
+    # the test side's positive rate is shifted from the one the network learnt: |mean P - rate|
+    # bounds the ECE from below, before and after any temperature
+    rng = np.random.default_rng(4)
+    margin = rng.normal(0, 2, 50_000)
+    labels = (rng.random(margin.shape) < 1 / (1 + np.exp(-(margin - 1.0)))).astype(int)
+    logits = np.stack([np.zeros_like(margin), margin], 1)
+    for temperature in (0.5, 1.0, 2.0, fit_temperature(labels, logits)):
+        s = summarise(labels, probabilities(logits, temperature))
+        bias = abs(s["mean_probability"] - s["positive_rate"])
+        assert bias > 0.1 and s["ece"] >= bias - 1e-12

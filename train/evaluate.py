@@ -31,7 +31,7 @@ from train.normalisation import load_normalisation
 from train.split import load_split, split_sides
 
 
-CALIBRATED_KEYS = ("loss", "ece", "accuracy")
+CALIBRATED_KEYS = ("loss", "ece", "accuracy", "mean_probability")
 SIDES = {"test": "test", "val": "validation"}  # --side: what train eval scores
 
 

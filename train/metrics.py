@@ -136,5 +136,8 @@ def summarise(labels: np.ndarray, probs: np.ndarray, scores: np.ndarray | None =
             "loss": log_loss(labels, probs), "auc": roc_auc(labels, ranked),
             "ap": average_precision(labels, ranked), "ece": expected_calibration_error(labels, probs),
             "positive_rate": float(labels.mean()) if len(labels) else float("nan"),
+            # mean predicted P(robust): |mean_probability - positive_rate| is a floor of the ECE
+            # (calibration in the large), which no temperature can lower
+            "mean_probability": float(probs.mean()) if len(labels) else float("nan"),
             "predicted_positive_rate": (tp + fp) / max(len(labels), 1),
             "tp": tp, "fp": fp, "tn": tn, "fn": fn}
