@@ -584,7 +584,9 @@ def partial_report(study: Study) -> list[str]:
     kept = [c for c in cells if c.claim in claims or (c.claim == "2" and "4" in claims)]
     models = [r for r in plan_models(study.budget, cells, study.claims)
               if is_done(study, f"plan-{r.name}")]
-    write_report(study, kept, models, main_data(study.budget), complete=claims)
+    finished = [r.name for r in unique_runs(cells) if is_done(study, f"train-{r.name}")]
+    write_report(study, kept, models, main_data(study.budget), complete=claims,
+                 also_runs=finished)
     if study.ledger:
         copy_report_to_ledger(study)
     return claims
@@ -655,7 +657,15 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.report:
         claims_done = partial_report(study)
-        print(f"study: {work / 'study.json'} holds claims {', '.join(claims_done) or 'none'}")
+        report = json.loads((work / "study.json").read_text())
+        print(f"study: {work / 'study.json'} holds claims {', '.join(claims_done) or 'none'} "
+              f"and {len(report['runs'])} finished runs (test side, best checkpoint):")
+        for name, run in report["runs"].items():
+            test = run["test"]
+            print(f"  {name:58s} acc {test['accuracy']:.4f}  AUC {test['auc']:.4f}  ECE "
+                  f"{test['ece']:.4f} -> {test['calibrated']['ece']:.4f} (T "
+                  f"{test['temperature']:.3f}), {test['n']} rows, val acc "
+                  f"{run['val']['accuracy']:.4f}")
         return 0
     run_study(study, args.max_steps)
     load_measured(study)

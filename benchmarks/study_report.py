@@ -168,13 +168,15 @@ def _rank_correlation(x: list[float], y: list[float]) -> float | None:
     return float(np.corrcoef(rx, ry)[0, 1])
 
 
-def write_report(study: Study, cells, models, main_spec, complete: list | None = None) -> dict:
+def write_report(study: Study, cells, models, main_spec, complete: list | None = None,
+                 also_runs: tuple = ()) -> dict:
     """study.json and the figures from `cells` (all of the study's, or those of the claims in
-    `complete`, a partial report: benchmarks/study.py --report)."""
+    `complete`, a partial report: benchmarks/study.py --report, whose `runs` and `calibration`
+    also hold the finished runs of the claims not complete, `also_runs`)."""
     tables: dict[str, list] = {}
     for cell in cells:
         tables.setdefault(cell.claim, []).append(_cell_row(study, cell))
-    runs = list(dict.fromkeys(r.name for c in cells for r in c.runs))
+    runs = list(dict.fromkeys([r.name for c in cells for r in c.runs] + list(also_runs)))
     planning = _planning(study, models)
     policy = study.budget.plan_policy
     success = [p["policies"][policy]["success_rate"] for p in planning]
