@@ -78,11 +78,11 @@ class Budget:
 
 
 BUDGETS = {
-    # 2-core CPU, about 6 h in all: 12 grasps per object and 1 image per pose (Dex-Net: 100, 50)
-    # so that the table runs see several epochs; rank50 plans (cem costs 5x as much).
-    # Sized by data, not by this machine's rates, so that its runs are the same wherever its
-    # ledger goes on: 4 epochs of the main training side a run (about 6 h in all where the CPU
-    # trains in bf16 with AMX, 3 to 4 times that in fp32 on AVX2) and 3 trials per object.
+    # 2-core CPU: 12 grasps per object and 1 image per pose (Dex-Net: 100, 50) so that the
+    # table runs see several epochs; rank50 plans (cem costs 5x as much). Sized by data, not by
+    # a machine's rates, so that its runs are the same wherever its ledger goes on: 4 epochs of
+    # the main training side a run and 3 trials per object (training about 4 h where the CPU
+    # trains in bf16 with AMX, about 25 h in fp32 on AVX2 alone: docs/study.md).
     "cpu": Budget("cpu", hours=6.0, grasps=12, images=1, res_images=1, pybullet=1015,
                   synth=200, epochs=4.0, trials=3),
     # the same study at Dex-Net 2.0's scale on a 16-core GPU machine: ~6.5 M rows of the main
@@ -439,7 +439,10 @@ def print_plan(study: Study, steps: list[Step], show_done: bool = True) -> None:
           f"{trials} plan eval trials per held-out object")
     extra = sum(s.estimate_s for s in left if s.extra)
     total = sum(v[1] for v in by_kind.values()) - extra
-    print(f"estimated compute left: {total / 3600:.2f} h (budget {study.budget.hours:g} h)")
+    b = study.budget
+    sized = (" at this machine's measured rates" if b.epochs or b.steps
+             else f" (budget {b.hours:g} h)")
+    print(f"estimated compute left: {total / 3600:.2f} h{sized}")
     if extra or any(s.extra for s in steps):
         print(f"claim 9 (the planner's data, beyond the budget): ~{extra / 3600:.2f} h left")
 
