@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from study import PAPER, Study
+from train.metrics import ece_noise_floor
 
 METRICS = ("accuracy", "auc", "ap", "ece")
 
@@ -114,6 +115,8 @@ def _calibration(study: Study, runs: list) -> list[dict]:
                      "val_ece": r["val"]["ece"], "val_ece_T": r["val"]["calibrated"]["ece"],
                      "val_ece_T_held_out": r["val"].get("calibrated_held_out", {}).get("ece"),
                      "test_ece": r["test"]["ece"], "test_ece_T": r["test"]["calibrated"]["ece"],
+                     "val_ece_noise_floor": ece_noise_floor(r["val"]["reliability"]),
+                     "test_ece_noise_floor": ece_noise_floor(r["test"]["reliability"]),
                      # calibration in the large (a floor of the ECE no temperature lowers)
                      "test_bias": r["test"]["mean_probability"] - r["test"]["positive_rate"],
                      "test_bias_T": (r["test"]["calibrated"]["mean_probability"]

@@ -49,6 +49,7 @@ def test_the_study_runs_every_step_and_writes_its_json(finished):
     # every run records ECE before and after temperature scaling on both sides
     for row in report["calibration"]:
         assert {"val_ece", "val_ece_T", "val_ece_T_held_out", "test_ece", "test_ece_T",
+                "test_ece_noise_floor", "test_bias", "test_bias_T",
                 "temperature"} <= set(row)
     # the held-out mesh is planned on, and never trained on
     assert report["meshes"]["heldout"]["files"] == ["jenga.obj"]

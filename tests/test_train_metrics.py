@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from train.evaluate import cross_fitted_calibration
-from train.metrics import (average_precision, expected_calibration_error, fit_temperature, margins,
-                           probabilities, reliability, roc_auc, summarise)
+from train.metrics import (average_precision, ece_noise_floor, expected_calibration_error,
+                           fit_temperature, margins, probabilities, reliability, roc_auc,
+                           summarise)
 
 
 def test_auc_and_ap_by_hand():
@@ -89,3 +90,12 @@ def test_no_temperature_lowers_the_ece_below_calibration_in_the_large():
         s = summarise(labels, probabilities(logits, temperature))
         bias = abs(s["mean_probability"] - s["positive_rate"])
         assert bias > 0.1 and s["ece"] >= bias - 1e-12
+
+
+def test_the_ece_noise_floor_is_the_ece_of_a_calibrated_predictor():
+    rng = np.random.default_rng(5)
+    probs = rng.beta(0.8, 1.2, 2000)
+    draws = [reliability((rng.random(probs.shape) < probs).astype(int), probs) for _ in range(300)]
+    simulated = np.mean([d["ece"] for d in draws])
+    assert ece_noise_floor(draws[0]) == pytest.approx(simulated, rel=0.1)
+    assert ece_noise_floor(draws[0]) == pytest.approx(0.03, abs=0.01)  # about 0.03 at 2,000 rows

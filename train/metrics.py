@@ -87,6 +87,18 @@ def reliability(labels: np.ndarray, probs: np.ndarray, n_bins: int = N_BINS) -> 
             "positive_rate": positive_rate, "ece": ece}
 
 
+def ece_noise_floor(bins: dict) -> float:
+    """The ECE a perfectly calibrated predictor would show with these reliability bins' counts
+    and mean probabilities (`reliability`'s count and mean_prob): the sum over bins of count/n
+    times E|binomial rate - p|, with the normal approximation sqrt(2 p (1 - p) / (pi count)).
+    An ECE near it says nothing about calibration."""
+    count = np.asarray(bins["count"], dtype=np.float64)
+    prob = np.nan_to_num(np.asarray(bins["mean_prob"], dtype=np.float64))
+    keep = count > 0
+    spread = np.sqrt(2.0 * prob[keep] * (1.0 - prob[keep]) / (np.pi * count[keep]))
+    return float(np.sum(count[keep] * spread) / max(count.sum(), 1.0))
+
+
 def expected_calibration_error(labels: np.ndarray, probs: np.ndarray, n_bins: int = N_BINS) -> float:
     return reliability(labels, probs, n_bins)["ece"]
 
