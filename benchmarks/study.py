@@ -669,6 +669,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{test['ece']:.4f} -> {test['calibrated']['ece']:.4f} (T "
                   f"{test['temperature']:.3f}), {test['n']} rows, val acc "
                   f"{run['val']['accuracy']:.4f}")
+        late = report["still_learning"]
+        print(f"  {late['best_in_last_tenth']} of {late['runs']} runs chose a checkpoint in "
+              "their last tenth of steps (still learning when they stopped)")
         return 0
     run_study(study, args.max_steps)
     load_measured(study)

@@ -164,6 +164,15 @@ def _planner(study: Study, cells) -> list[dict]:
     return rows
 
 
+def _still_learning(study: Study, runs: list) -> dict:
+    """How many runs validation chose a checkpoint of in their last tenth of steps: runs that
+    were still improving when they stopped (underfit), where a regulariser such as augmentation
+    is expected to cost accuracy rather than win it."""
+    late = [name for name in runs if _result(study, f"train-{name}")["test"]["checkpoint_step"]
+            >= 0.9 * _result(study, f"train-{name}")["steps"]]
+    return {"runs": len(runs), "best_in_last_tenth": len(late), "names": late}
+
+
 def _rank_correlation(x: list[float], y: list[float]) -> float | None:
     if len(x) < 3:
         return None
@@ -194,6 +203,7 @@ def write_report(study: Study, cells, models, main_spec, complete: list | None =
         "tables": tables, "paper": PAPER, "differences": _differences(tables),
         "calibration": _calibration(study, runs), "planning": planning,
         "planner": _planner(study, cells),
+        "still_learning": _still_learning(study, runs),
         "planning_rank_correlation": {
             "val_accuracy": _rank_correlation([p["val_accuracy"] for p in planning], success),
             "test_accuracy": _rank_correlation([p["test_accuracy"] for p in planning], success)},
