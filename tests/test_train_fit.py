@@ -2,6 +2,7 @@
 
 import csv
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -98,6 +99,17 @@ def test_run_folder_and_eval(data, tmp_path, capsys):
     assert main(["eval", str(run), "--device", "cpu", "--side", "val"]) == 0
     text = capsys.readouterr().out
     assert "raw (T = 1)" in text and "fitted on these same rows" in text and "held out" in text
+
+
+def test_a_copied_run_resumes_in_the_copy_and_leaves_the_original_alone(data, tmp_path):
+    args = ["fit", "--data", str(data), "--split", "pose", *BASE, "--seed", "3"]
+    assert main([*args, "--out", str(tmp_path / "first"), "--steps", "4"]) == 0
+    shutil.copytree(tmp_path / "first", tmp_path / "copy")
+    before = {p.name: p.read_bytes() for p in (tmp_path / "first").iterdir()}
+    assert main(["fit", "--out", str(tmp_path / "copy"), "--resume", "--steps", "8"]) == 0
+    assert {p.name: p.read_bytes() for p in (tmp_path / "first").iterdir()} == before
+    assert json.loads((tmp_path / "copy" / "metrics.json").read_text())["step"] == 8
+    assert json.loads((tmp_path / "copy" / "config.json").read_text())["out"] == str(tmp_path / "copy")
 
 
 def test_log_rows_average_log_every_steps_and_resume_exactly(data, tmp_path):
@@ -212,7 +224,6 @@ def test_resume_on_another_dataset_is_refused(data, tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"--data {other}" in err and "fingerprint" in err
     # The same content in another folder is the same dataset: the resume goes on.
-    import shutil
     moved = tmp_path / "moved"
     shutil.copytree(data, moved)
     assert main(["fit", "--out", str(run), "--resume", "--data", str(moved), "--steps", "6"]) == 0

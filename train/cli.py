@@ -77,7 +77,9 @@ def _fit(args: argparse.Namespace) -> int:
         config = read_run_config(args.out)
         import dataclasses
 
-        config = validate(dataclasses.replace(config, **given))
+        # the run goes on in the folder given, also when it was copied or moved from the one
+        # its config.json names
+        config = validate(dataclasses.replace(config, **given, out=str(args.out)))
     else:
         if "data" not in given:
             raise ConfigError("train fit: --data is required; give a dataset folder.")
