@@ -168,8 +168,9 @@ def _still_learning(study: Study, runs: list) -> dict:
     """How many runs validation chose a checkpoint of in their last tenth of steps: runs that
     were still improving when they stopped (underfit), where a regulariser such as augmentation
     is expected to cost accuracy rather than win it."""
-    late = [name for name in runs if _result(study, f"train-{name}")["test"]["checkpoint_step"]
-            >= 0.9 * _result(study, f"train-{name}")["steps"]]
+    results = {name: _result(study, f"train-{name}") for name in runs}
+    late = [name for name, r in results.items()
+            if r["test"]["checkpoint_step"] >= 0.9 * r["steps"]]
     return {"runs": len(runs), "best_in_last_tenth": len(late), "names": late}
 
 
