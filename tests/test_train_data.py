@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from datagen.shards import DatasetError
-from train.data import open_dataset
+from train.data import open_dataset, soft_labels
 from train.loader import BlockShuffleStream, _round_robin_resume, make_loader
 from train.normalisation import compute_normalisation
 from train.split import make_split, split_rows, split_sides
@@ -268,3 +268,35 @@ def test_dexnet_open_checks_image_shapes_from_headers(rows, tmp_path):
     (root / "tensors" / "depth_ims_tf_table_00001.npz").write_bytes(b"not a zip")
     with pytest.raises(DatasetError, match="not an np.savez_compressed file"):
         open_dataset(root)
+
+
+def test_soft_labels_are_half_at_the_threshold_and_rise_with_the_margin():
+    q = np.array([-1e-3, 0.0, 0.001, 0.002, 0.004, 0.006, 0.1])
+    np.testing.assert_allclose(soft_labels(q, 0.002), [0, 0, 1 - 2 ** -0.5, 0.5, 0.75, 0.875, 1],
+                               atol=1e-6)
+    # the soft and the hard label agree on which side of one half a grasp lies
+    q = np.random.default_rng(0).uniform(0, 0.01, 1000)
+    np.testing.assert_array_equal(soft_labels(q, 0.002) > 0.5, q > 0.002)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_a_soft_stream_adds_each_rows_soft_target_to_the_same_batches(rows, numbered, workers):
+    hard = BlockShuffleStream(numbered, np.arange(120), 8, shuffle=True, seed=2, block_rows=5,
+                              window_batches=2)
+    soft = BlockShuffleStream(numbered, np.arange(120), 8, shuffle=True, seed=2, block_rows=5,
+                              window_batches=2, soft=True)
+    for (d, z, label), (ds, zs, ls, target) in zip(make_loader(hard, workers),
+                                                   make_loader(soft, workers), strict=True):
+        assert torch.equal(d, ds) and torch.equal(z, zs) and torch.equal(label, ls)
+        assert target.dtype == torch.float32
+        row = z.numpy().astype(int)  # the numbered dataset's grasp_depth is the row number
+        np.testing.assert_allclose(target.numpy(), soft_labels(rows["robust_quality"][row], 0.002))
+        np.testing.assert_array_equal(target.numpy() > 0.5, label.numpy() == 1)
+
+
+def test_the_dexnet_reader_reads_robust_quality(rows, tmp_path):
+    rows = dict(rows)
+    ds = open_dataset(write_dexnet(tmp_path, rows, per_file=50))
+    got = ds.read(1, 0, 50, ("robust_quality", "label"))
+    np.testing.assert_allclose(got["robust_quality"], rows["robust_quality"][50:100])
+    np.testing.assert_array_equal(got["label"], rows["robust_quality"][50:100] > 0.002)

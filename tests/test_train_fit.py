@@ -237,3 +237,25 @@ def test_verify_refuses_a_folder_without_a_manifest(tmp_path, capsys):
                  "--out", str(tmp_path / "run")]) == 2
     assert "has no manifest.json to check its shards against" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_soft_targets_train_resume_exactly_and_are_scored_on_the_label(data, tmp_path, capsys):
+    args = ["fit", "--data", str(data), "--split", "pose", *BASE, "--seed", "3", "--target", "soft",
+            *_log_every(tmp_path, 1)]
+    assert main([*args, "--out", str(tmp_path / "whole"), "--steps", "8"]) == 0
+    assert main([*args, "--out", str(tmp_path / "cut"), "--steps", "3"]) == 0
+    assert main(["fit", "--out", str(tmp_path / "cut"), "--resume", "--steps", "8"]) == 0
+    whole, cut = _log(tmp_path / "whole"), _log(tmp_path / "cut")
+    assert [r["loss"] for r in cut] == [r["loss"] for r in whole]
+    assert json.loads((tmp_path / "whole" / "config.json").read_text())["target"] == "soft"
+    # the same seed, weights and batches with the 0/1 label: only the loss's target differs
+    hard = [a for a in args if a not in ("--target", "soft")]
+    assert main([*hard, "--out", str(tmp_path / "hard"), "--steps", "1"]) == 0
+    assert _log(tmp_path / "hard")[0]["loss"] != whole[0]["loss"]
+    assert _log(tmp_path / "hard")[0]["accuracy"] == whole[0]["accuracy"]
+    # validation scores the 0/1 label: its positive rate is the side's share of labels 1
+    final = json.loads((tmp_path / "whole" / "metrics.json").read_text())["final"]
+    assert 0.0 < final["positive_rate"] < 1.0
+    (tmp_path / "bad.yaml").write_text("target: quality\n")
+    message = _error(capsys, [*hard, "--config", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "bad")])
+    assert "target" in message and "soft" in message

@@ -8,7 +8,8 @@ import sys
 
 from datagen.config import ConfigError, refused
 from datagen.shards import DatasetError
-from train.config import ARCHS, DEVICES, OPTIMIZERS, SPLITS, load_config, read_run_config, validate
+from train.config import (ARCHS, DEVICES, OPTIMIZERS, SPLITS, TARGETS, load_config, read_run_config,
+                          validate)
 from train.recipes import RECIPES
 from train.precision import PRECISIONS
 
@@ -152,6 +153,9 @@ def _split_and_recipe_flags(fit: argparse.ArgumentParser) -> None:
     fit.add_argument("--recipe", choices=tuple(RECIPES),
                      help="default (seed paper's Adam) | dexnet2 (gqcnn's SGD recipe)")
     fit.add_argument("--seeds", help="comma list: one run per seed into OUT/seed-N")
+    fit.add_argument("--target", choices=TARGETS,
+                     help="label: the 0/1 label (default, Dex-Net) | soft: 1 - 2^(-q/threshold) "
+                          "of the robust quality q, 0.5 at the threshold (docs/training.md)")
     fit.add_argument("--max-train-ids", dest="max_train_ids", type=int,
                      help="keep N of the training side's ids (objects, poses, ...), drawn with "
                           "the seed; validation and test unchanged (default 0: all)")
@@ -159,7 +163,7 @@ def _split_and_recipe_flags(fit: argparse.ArgumentParser) -> None:
 
 def _split_and_recipe_given(args: argparse.Namespace) -> dict:
     given = {k: getattr(args, k) for k in ("val_fraction", "test_fraction", "recipe",
-                                           "max_train_ids")
+                                           "max_train_ids", "target")
              if getattr(args, k) is not None}
     if {"val_fraction", "test_fraction"} & set(given) and not args.resume:
         given["train_fraction"] = 0.0  # the flags win over an older config file's train_fraction

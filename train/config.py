@@ -24,6 +24,7 @@ ARCHS = tuple(NETWORKS)  # train/models.py
 AUGMENTATIONS = ("sym", "mult", "multz", "gp")  # normalize is always on
 OPTIMIZERS = ("adam", "sgd")
 DEVICES = ("auto", "cpu", "cuda")
+TARGETS = ("label", "soft")
 REFERENCE_LR = {"adam": 1e-4, "sgd": 0.01}  # seed paper (Adam); Dex-Net's GQ-CNN 2.0 (SGD)
 
 
@@ -66,6 +67,10 @@ class TrainConfig:
     weight_decay: float = 1e-5  # L2 penalty added to the gradient (both optimizers)
     momentum: float = 0.9  # sgd only
     class_weight: str = "none"  # none | balanced: weight classes by n / (2 n_class) in the loss
+    # what the loss fits: label (Dex-Net: robust quality above the dataset's threshold, 0 or 1)
+    # | soft (1 - 2^(-q / threshold), train.data.soft_labels: 0.5 at the threshold, rising with
+    # the margin above it); accuracy, validation and `train eval` score the 0/1 label either way
+    target: str = "label"
     seed: int = 0  # split, weight init, data order and augmentation draws
     # machinery
     workers: int = 2  # loader processes (0: read in the training process)
@@ -110,7 +115,7 @@ def _names_augmentations(aug: str) -> bool:
 FLAGS = {key: "--" + key.replace("_", "-") for key in (
     "data", "out", "split", "val_fraction", "test_fraction", "recipe", "arch", "aug", "epochs",
     "steps", "seed", "batch_size", "lr", "optimizer", "workers", "device", "precision",
-    "compile", "max_train_ids")}
+    "compile", "max_train_ids", "target")}
 
 # Every range and enum of a train config, by key (datagen.config's grammar and rule makers).
 RULES: dict[str, Rule] = {
@@ -119,6 +124,7 @@ RULES: dict[str, Rule] = {
     "optimizer": one_of(OPTIMIZERS),
     "device": one_of(DEVICES),
     "class_weight": one_of(("none", "balanced")),
+    "target": one_of(TARGETS),
     "precision": one_of(PRECISIONS),
     "aug": (_names_augmentations, f"none, all, or a comma list of {','.join(AUGMENTATIONS)}"),
     "recipe": one_of(RECIPES),

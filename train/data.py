@@ -64,13 +64,16 @@ class Dataset:
     def file_rows(self, index: int) -> int:
         return int(self.offsets[index + 1] - self.offsets[index])
 
-    def read(self, index: int, start: int, stop: int) -> dict[str, np.ndarray]:
+    def read(self, index: int, start: int, stop: int,
+             fields: tuple[str, ...] = _READ_FIELDS) -> dict[str, np.ndarray]:
         """Rows [start, stop) of file `index`: depth_ims (n, S, S) float32 metres,
-        grasp_depth (n,) float32 metres, label (n,) uint8."""
+        grasp_depth (n,) float32 metres, label (n,) uint8, and robust_quality (n,) float32
+        where `fields` names it."""
         if self.format == "dexnet":
-            return {name: arr[start:stop] for name, arr in self._read_dexnet(index).items()}
+            arrays = self._read_dexnet(index)
+            return {name: arrays[name][start:stop] for name in fields}
         handle = self._h5(index)
-        return {name: handle[name][start:stop] for name in _READ_FIELDS}
+        return {name: handle[name][start:stop] for name in fields}
 
     def read_rows(self, rows: np.ndarray) -> dict[str, np.ndarray]:
         """Any global rows (n,) int: depth_ims, grasp_depth, label, object_id, pose_id, image_id,
@@ -116,9 +119,20 @@ class Dataset:
             "depth_ims": depth.reshape(depth.shape[0], depth.shape[1], depth.shape[2]).astype(np.float32),
             "grasp_depth": poses[:, 2].astype(np.float32),
             "label": (quality > self.label_threshold).astype(np.uint8),
+            "robust_quality": quality.astype(np.float32),
         }
         self._handles["dexnet"] = (index, arrays)
         return arrays
+
+
+def soft_labels(robust_quality: np.ndarray, threshold: float) -> np.ndarray:
+    """The soft target of `train fit --target soft`: 1 - 2^(-q / threshold) of each robust
+    quality q, float32: 0 for a colliding or unstable grasp (q = 0), 0.5 at the label threshold
+    (so the soft and the hard label agree on which side of 0.5 a grasp lies), 0.75 at twice it,
+    towards 1 with the margin. A network trained on it ranks a grasp far above the threshold
+    over a marginal one, which the 0/1 label cannot tell apart."""
+    q = np.maximum(np.asarray(robust_quality, dtype=np.float64), 0.0)
+    return (1.0 - np.exp2(-q / threshold)).astype(np.float32)
 
 
 def fingerprint(dataset: Dataset) -> str:

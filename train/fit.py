@@ -154,7 +154,8 @@ def open_run(config: TrainConfig, resume: bool) -> Run:
                            f"trained on {checkpoint['out_size']} px; resume with the run's dataset.")
     train_stream = BlockShuffleStream(dataset, train_rows, config.batch_size, shuffle=True,
                                       seed=config.seed, block_rows=config.block_rows,
-                                      window_batches=config.window_batches, rank=rank, world=world)
+                                      window_batches=config.window_batches, rank=rank, world=world,
+                                      soft=config.target == "soft")
     val_stream = BlockShuffleStream(dataset, val_rows, config.batch_size, shuffle=False,
                                     block_rows=config.block_rows, window_batches=config.window_batches)
     if len(train_stream) == 0:
@@ -203,14 +204,16 @@ def training_batches(run: Run) -> Iterator[tuple[int, tuple[torch.Tensor, ...]]]
 # one training step: augment raw metres, normalise, forward, backward, update
 def train_step(run: Run, batch: tuple[torch.Tensor, ...]) -> None:
     config = run.config
-    depth, z, label = (t.to(run.device, non_blocking=True) for t in batch)
+    depth, z, label, *soft = (t.to(run.device, non_blocking=True) for t in batch)
     if run.augs:
         depth, z = augment(depth, z, run.augs, augmentation_rng(config.seed, run.rank, run.step),
                            config.gamma_shape, config.gp_prob, config.gp_grid, config.gp_sigma)
     with autocast(run.device, config.precision):  # float32 weights; bf16 compute where asked
         logits = run.net(*network_inputs(depth, z, run.norm))
     logits = logits.float()  # the loss and its gradient's start in float32
-    loss = F.cross_entropy(logits, label, weight=run.class_weight)
+    # --target soft: cross-entropy against the probabilities (1 - s, s) instead of the class
+    target = torch.stack([1.0 - soft[0], soft[0]], 1) if soft else label
+    loss = F.cross_entropy(logits, target, weight=run.class_weight)
     run.optimizer.zero_grad(set_to_none=True)
     loss.backward()
     run.optimizer.step()

@@ -16,23 +16,26 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from train.data import Dataset
+from train.data import Dataset, soft_labels
 
 
 class BlockShuffleStream(IterableDataset):
-    """Batches (depth (B, S, S) float32 metres, z (B,) float32 metres, label (B,) int64) of `rows`.
+    """Batches (depth (B, S, S) float32 metres, z (B,) float32 metres, label (B,) int64) of `rows`,
+    and a fourth member, the soft target (B,) float32 of train.data.soft_labels, with `soft`.
 
     rows : (n,) int global row numbers of `dataset` to draw from
     shuffle : permute blocks and rows each epoch (training) or keep file order (validation)
     drop_last : drop the final partial batch of an epoch (training)
     rank, world : this process's share under DDP; windows are dealt round-robin over
         world x workers streams, and every rank gets the same number of batches
+    soft : also yield each row's soft target (its robust quality against the dataset's threshold)
     """
 
     def __init__(self, dataset: Dataset, rows: np.ndarray, batch_size: int, *, shuffle: bool,
                  seed: int = 0, block_rows: int = 256, window_batches: int = 32,
-                 drop_last: bool | None = None, rank: int = 0, world: int = 1):
+                 drop_last: bool | None = None, rank: int = 0, world: int = 1, soft: bool = False):
         self.dataset = dataset
+        self.soft = soft
         self.rows = np.sort(np.asarray(rows, dtype=np.int64))
         self.batch_size = batch_size
         self.shuffle = shuffle
@@ -105,18 +108,21 @@ class BlockShuffleStream(IterableDataset):
             if skip >= n_batches:
                 skip -= n_batches
                 continue
-            depth, z, label = self._read(positions)
+            arrays = self._read(positions)
             if self.shuffle:
                 perm = np.random.default_rng([self.seed, self.epoch, index]).permutation(len(positions))
-                depth, z, label = depth[perm], z[perm], label[perm]
+                arrays = tuple(a[perm] for a in arrays)
             for b in range(skip, n_batches):
                 part = slice(b * self.batch_size, (b + 1) * self.batch_size)
-                yield (torch.from_numpy(depth[part]), torch.from_numpy(z[part]),
-                       torch.from_numpy(label[part].astype(np.int64)))
+                depth, z, label, *soft = (a[part] for a in arrays)
+                yield (torch.from_numpy(depth), torch.from_numpy(z),
+                       torch.from_numpy(label.astype(np.int64)), *map(torch.from_numpy, soft))
             skip = 0
 
     def _read(self, positions: np.ndarray):
-        """Rows at `positions` (into self.rows), read one contiguous slice per block."""
+        """(depth, z, label[, soft target]) of the rows at `positions` (into self.rows), read
+        one contiguous slice per block."""
+        fields = ("depth_ims", "grasp_depth", "label", *(("robust_quality",) if self.soft else ()))
         positions = np.sort(positions)
         file_of, local = self._file_of[positions], self._local[positions]
         block = np.searchsorted(self._block_starts, positions, side="right") - 1
@@ -124,10 +130,13 @@ class BlockShuffleStream(IterableDataset):
         parts = []
         for a, b in zip(cuts[:-1], cuts[1:]):
             lo, hi = int(local[a]), int(local[b - 1]) + 1
-            chunk = self.dataset.read(int(file_of[a]), lo, hi)
+            chunk = self.dataset.read(int(file_of[a]), lo, hi, fields)
             take = local[a:b] - lo
-            parts.append((chunk["depth_ims"][take], chunk["grasp_depth"][take], chunk["label"][take]))
-        return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+            parts.append(tuple(chunk[name][take] for name in fields))
+        arrays = [np.concatenate([p[i] for p in parts]) for i in range(len(fields))]
+        if self.soft:
+            arrays[3] = soft_labels(arrays[3], self.dataset.label_threshold)
+        return tuple(arrays)
 
 
 def _round_robin_resume(counts: np.ndarray, skip: int) -> tuple[np.ndarray, np.ndarray]:
