@@ -123,7 +123,9 @@ def main():
                     clock = {"crops": 0.0, "network": 0.0}
                     plan = plan_grasp(d, k, timed_score(model, d, k, clock, inference), config,
                                       0.05, np.random.default_rng(0),
-                                      mask if masked else None, policy=policy)
+                                      mask if masked else None, policy=policy,
+                                      gripper=model.build.gripper,
+                                      clearance=model.build.grasps.table_clearance)
                     rows[planner].append((plan.seconds, plan.evaluations, clock["network"],
                                           clock["crops"]))
         cem_median = np.median([r[0] for r in rows["cem"]])

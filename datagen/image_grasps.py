@@ -19,8 +19,9 @@ import numpy as np
 
 from datagen.config import WIDTH_DEPTHS, SamplerConfig
 
-__all__ = ["WIDTH_DEPTHS", "ImageGrasps", "camera_grasps", "depth_edges", "grasp_poses",
-           "lift_grasps", "opening_depth", "sample_image_grasps", "surface_depth", "width_px"]
+__all__ = ["WIDTH_DEPTHS", "ImageGrasps", "SurfaceCheck", "camera_grasps", "clear_of_surface",
+           "depth_edges", "grasp_poses", "lift_grasps", "opening_depth", "sample_image_grasps",
+           "surface_depth", "width_px"]
 
 
 @dataclass
@@ -110,6 +111,76 @@ def lift_grasps(grasps: ImageGrasps, intr: np.ndarray, camera_pose: np.ndarray,
     rotations = np.einsum("ij,njk->nik", to_obj[:3, :3],
                           grasp_poses(centers_cam, axes_cam)[:, :3, :3])
     return centers, axes, rotations
+
+
+def clear_of_surface(depth: np.ndarray, intr: np.ndarray, grasps: ImageGrasps, gripper,
+                     clearance: float = 0.0) -> np.ndarray:
+    """(n,) bool: whether the open gripper, coming down the optical axis to each grasp, stays
+    clear of every surface the depth image shows (`SurfaceCheck`, which see)."""
+    return SurfaceCheck(depth, intr, gripper, clearance)(grasps)
+
+
+class SurfaceCheck:
+    """A free-space check of image grasps against one depth image alone.
+
+    The gripper is datagen's box model (`swept_gripper_boxes` of `gripper`, a GripperConfig, at
+    its tip_depth): two fingers and the palm. Each box is extended towards the camera, since the
+    gripper arrives from there; a grasp collides when a pixel's 3-D point (its ray at the depth
+    the image reads) lies inside the footprint of a box (the box's extent across the optical
+    axis, about the grasp centre) and nearer the camera than that box's far face less
+    `clearance` (metres; datagen's grasps.table_clearance, by which its collision check lifts the
+    object off the table, so that fingertips may touch the table as they do there). Surfaces the
+    camera cannot see (the far side of an object, a table hidden under it) are not checked, so
+    a grasp that passes may still collide; one that fails meets a surface the camera sees.
+    Every `stride`-th pixel of each grasp's neighbourhood is tested (2: a quarter of them; a
+    YuMi finger is 9 pixels thick at 0.7 m with fx 525).
+
+    depth : (H, W) metres without holes; intr : (4,) fx, fy, cx, cy. Calling it with
+    ImageGrasps (n) returns (n,) bool, True where clear.
+    """
+
+    def __init__(self, depth: np.ndarray, intr: np.ndarray, gripper, clearance: float = 0.0,
+                 stride: int = 2, chunk: int = 64):
+        from datagen.collision import swept_gripper_boxes
+
+        self.depth, self.intr, self.chunk = depth, intr, chunk
+        self.centres, self.half = swept_gripper_boxes(gripper, 0.0, gripper.tip_depth)
+        self.far = self.centres[:, 2] + self.half[:, 2] - clearance  # grasp-frame z of far faces
+        fx, fy, cx, cy = (float(v) for v in intr)
+        height, width = depth.shape
+        rows, cols = np.mgrid[0:height, 0:width]
+        self.cloud = np.stack([(cols - cx) / fx * depth, (rows - cy) / fy * depth, depth],
+                              axis=-1).astype(np.float32)
+        # the pixels around a centre that can show a point of a footprint, at the nearest depth
+        reach = float(np.max(np.linalg.norm(np.abs(self.centres[:, :2]) + self.half[:, :2], axis=1)))
+        nearest = float(depth[depth > 0].min()) if (depth > 0).any() else 1.0
+        radius = int(np.ceil(reach * max(fx, fy) / nearest))
+        d = np.arange(-radius, radius + 1, stride)
+        offsets = np.stack(np.meshgrid(d, d, indexing="ij"), -1).reshape(-1, 2)
+        self.offsets = offsets[np.linalg.norm(offsets, axis=1) <= radius]
+
+    def __call__(self, grasps: ImageGrasps) -> np.ndarray:
+        height, width = self.depth.shape
+        centers_cam, axes_cam = camera_grasps(grasps, self.intr)
+        clear = np.ones(len(grasps), dtype=bool)
+        for start in range(0, len(grasps), self.chunk):
+            part = slice(start, start + self.chunk)
+            pixel = np.rint(grasps.centers[part]).astype(int)[:, None, :] + self.offsets
+            inside = ((pixel[..., 0] >= 0) & (pixel[..., 0] < height)
+                      & (pixel[..., 1] >= 0) & (pixel[..., 1] < width))
+            r = np.clip(pixel[..., 0], 0, height - 1)
+            c = np.clip(pixel[..., 1], 0, width - 1)
+            points = self.cloud[r, c] - centers_cam[part, None, :].astype(np.float32)
+            x_axis = axes_cam[part].astype(np.float32)  # jaw axis; y = optical axis x jaw axis
+            x = points[..., 0] * x_axis[:, None, 0] + points[..., 1] * x_axis[:, None, 1]
+            y = points[..., 1] * x_axis[:, None, 0] - points[..., 0] * x_axis[:, None, 1]
+            z = points[..., 2]
+            hit = np.zeros(x.shape, dtype=bool)
+            for centre, extent, face in zip(self.centres, self.half, self.far):
+                hit |= ((np.abs(x - centre[0]) <= extent[0]) & (np.abs(y - centre[1]) <= extent[1])
+                        & (z < face))
+            clear[part] = ~np.any(hit & inside & (self.depth[r, c] > 0), axis=1)
+        return clear
 
 
 def depth_edges(depth: np.ndarray, config: SamplerConfig, segmask: np.ndarray | None = None):

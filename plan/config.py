@@ -58,6 +58,10 @@ class PlanConfig:
     inference: str = "eager"
     fast: CEMConfig = field(default_factory=_fast_cem)  # the `fast` policy's cross-entropy method
     fast_inference: str = "auto"  # the `fast` policy's inference path (auto: the fastest here)
+    # score 0, without the network, every grasp whose open gripper (the model's dataset's, boxes)
+    # would meet a surface the depth image shows on its way down the optical axis
+    # (datagen/image_grasps.py clear_of_surface); false: Dex-Net 2.0's policy, the network alone
+    free_space: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

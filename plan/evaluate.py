@@ -212,7 +212,8 @@ def run_trial(trial: int, policies: list[str], objects: list[HeldOutObject],
                                   model.scorer(scene.depth, scene.intr, config.plan.batch_size,
                                                inference),
                                   config.plan, model.max_width, plan_rng, segmask,
-                                  policy=policy, num_candidates=count)
+                                  policy=policy, num_candidates=count,
+                                  gripper=model.build.gripper, clearance=model.build.grasps.table_clearance)
                 chosen, predicted = plan.grasps(), plan.quality
                 evaluations = network_evaluations = plan.evaluations
         except NoGraspFound:
@@ -281,6 +282,25 @@ def summarise(records: list[dict], policies: list[str]) -> dict:
     return out
 
 
+def _with_new_defaults(old: dict, new: dict) -> dict:
+    """`old` settings with every config key it lacks taken at its default, so that an
+    evaluation written before a key existed resumes when the key keeps its default value."""
+    defaults = EvalConfig().to_dict()
+
+    def fill(old_part, new_part, default_part):
+        if not (isinstance(old_part, dict) and isinstance(new_part, dict)):
+            return old_part
+        filled = dict(old_part)
+        for key, value in new_part.items():
+            if key not in filled and isinstance(default_part, dict) and key in default_part:
+                filled[key] = default_part[key]
+            elif key in filled and isinstance(default_part, dict):
+                filled[key] = fill(filled[key], value, default_part.get(key))
+        return filled
+
+    return {**old, "config": fill(old.get("config"), new["config"], defaults)}
+
+
 def evaluate_policies(model: PlanningModel, meshes: str | Path, trials: int, policies: list[str],
                       out: str | Path, config: EvalConfig, progress: bool = True) -> dict:
     """Run (or resume) the trials into out/trials.jsonl; write out/eval.json and out/grid.png."""
@@ -293,7 +313,8 @@ def evaluate_policies(model: PlanningModel, meshes: str | Path, trials: int, pol
                 "config": config.to_dict(), "objects": [o.name for o in objects]}
     settings_path = out / "settings.json"
     trials_path = out / TRIALS_NAME
-    if settings_path.is_file() and json.loads(settings_path.read_text()) != settings:
+    if settings_path.is_file() and _with_new_defaults(json.loads(settings_path.read_text()),
+                                                      settings) != settings:
         raise EvalError(f"--out {out} holds an evaluation with other settings (model, meshes, "
                         "policies or config); use a new --out folder, or the same arguments "
                         "to resume it.")

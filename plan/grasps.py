@@ -7,9 +7,10 @@ code; this module is the planner's name for them.
 
 from __future__ import annotations
 
-from datagen.image_grasps import (WIDTH_DEPTHS, ImageGrasps, camera_grasps, depth_edges,
-                                  grasp_poses, lift_grasps, opening_depth, sample_image_grasps,
-                                  surface_depth, width_px)
+from datagen.image_grasps import (WIDTH_DEPTHS, ImageGrasps, SurfaceCheck, camera_grasps,
+                                  clear_of_surface, depth_edges, grasp_poses, lift_grasps,
+                                  opening_depth, sample_image_grasps, surface_depth, width_px)
 
-__all__ = ["WIDTH_DEPTHS", "ImageGrasps", "camera_grasps", "depth_edges", "grasp_poses",
-           "lift_grasps", "opening_depth", "sample_image_grasps", "surface_depth", "width_px"]
+__all__ = ["WIDTH_DEPTHS", "ImageGrasps", "SurfaceCheck", "camera_grasps", "clear_of_surface",
+           "depth_edges", "grasp_poses", "lift_grasps", "opening_depth", "sample_image_grasps",
+           "surface_depth", "width_px"]

@@ -18,7 +18,8 @@ from typing import TYPE_CHECKING, Callable, NamedTuple
 import numpy as np
 from scipy.special import logsumexp
 
-from plan.grasps import ImageGrasps, camera_grasps, grasp_poses, sample_image_grasps, width_px
+from plan.grasps import (ImageGrasps, SurfaceCheck, camera_grasps, grasp_poses,
+                         sample_image_grasps, width_px)
 
 if TYPE_CHECKING:  # annotations only: plan/config.py reads POLICIES from here
     from plan.config import CEMConfig, PlanConfig
@@ -290,18 +291,44 @@ POLICIES: dict[str, Policy] = {
 }
 
 
+class FreeSpaceScore:
+    """`score` behind the image's free-space check (`SurfaceCheck`, config.free_space): a
+    grasp whose gripper would meet a surface the image shows scores 0 without reaching the
+    network; `evaluations` counts the grasps that did."""
+
+    def __init__(self, score: Score, depth: np.ndarray, intr: np.ndarray, gripper,
+                 clearance: float):
+        self.score, self.check = score, SurfaceCheck(depth, intr, gripper, clearance)
+        self.evaluations = 0
+
+    def __call__(self, grasps: ImageGrasps) -> np.ndarray:
+        clear = np.flatnonzero(self.check(grasps))
+        q = np.zeros(len(grasps))
+        if len(clear):
+            q[clear] = self.score(grasps.subset(clear))
+            self.evaluations += len(clear)
+        return q
+
+
 def plan_grasp(depth: np.ndarray, intr: np.ndarray, score: Score, config: PlanConfig,
                max_width: float, rng: np.random.Generator, segmask: np.ndarray | None = None,
-               policy: str | None = None, num_candidates: int | None = None) -> PlannedGrasp:
+               policy: str | None = None, num_candidates: int | None = None,
+               gripper=None, clearance: float = 0.0) -> PlannedGrasp:
     """Plan one grasp on a hole-free depth image (H, W) metres with intrinsics (4,).
 
     policy : a name in POLICIES (default config.policy); num_candidates: antipodal samples drawn
-    (default the policy's `samples`: config.rank_samples, cem's seed set cem.num_seed_samples).
+    (default the policy's `samples`: config.rank_samples, cem's seed set cem.num_seed_samples);
+    gripper, clearance : the GripperConfig the free-space check (config.free_space) places, and
+    how far its fingertips may reach past a surface (the dataset's grasps.table_clearance).
     Raises NoGraspFound when the sampler finds no candidate.
     """
     policy = policy or config.policy
     if policy not in POLICIES:
         raise ValueError(f"policy {policy!r}: choose one of {', '.join(POLICIES)}.")
+    if config.free_space:
+        if gripper is None:
+            raise ValueError("free_space: give plan_grasp the gripper (a GripperConfig).")
+        score = FreeSpaceScore(score, depth, intr, gripper, clearance)
     start = time.perf_counter()
     if num_candidates is None:
         num_candidates = POLICIES[policy].samples(config)
@@ -312,6 +339,8 @@ def plan_grasp(depth: np.ndarray, intr: np.ndarray, score: Score, config: PlanCo
                            "(metres), the segmentation mask, or lower sampler.depth_grad_thresh.")
     chosen, quality, evaluations = POLICIES[policy].choose(
         Candidates(candidates, intr, depth.shape, max_width, segmask), score, config, rng)
+    if isinstance(score, FreeSpaceScore) and evaluations:
+        evaluations = score.evaluations  # the grasps the network scored (none for `random`)
     centers, axes = camera_grasps(chosen, intr)
     return PlannedGrasp(
         policy=policy, center=(float(chosen.centers[0, 0]), float(chosen.centers[0, 1])),

@@ -9,7 +9,7 @@ import trimesh
 from scipy.ndimage import gaussian_filter
 
 from datagen.collision import CollisionChecker
-from datagen.config import GraspsConfig, GripperConfig, QualityConfig, RenderConfig
+from datagen.config import GraspsConfig, GripperConfig, QualityConfig, RenderConfig, SamplerConfig
 from datagen.crops import crop_grasps, project
 from datagen.grasps import Grasps, sample_antipodal
 from datagen.ingest import prepare_mesh
@@ -18,7 +18,7 @@ from datagen.quality import robust_quality
 from datagen.raycast import MeshRaycaster, jaw_contacts
 from datagen.render import render_depth, sample_cameras
 from plan.config import PlanConfig
-from plan.grasps import ImageGrasps, camera_grasps, sample_image_grasps
+from plan.grasps import ImageGrasps, camera_grasps, clear_of_surface, lift_grasps, sample_image_grasps
 from plan.images import InputError, inpaint, read_depth, read_intrinsics, read_segmask, write_intrinsics
 from plan.model import planning_crops
 from plan.policy import fit_gmm, plan_grasp
@@ -307,3 +307,73 @@ def test_opening_depth_is_the_objects_with_width_depth_object():
     assert opening_depth(depth, SamplerConfig(width_depth="image"), mask) == 0.50
     assert opening_depth(depth, SamplerConfig(width_depth="object"), mask) == 0.65 + 0.005
     assert opening_depth(depth, SamplerConfig(width_depth="object"), None) == 0.50
+
+
+def _table_and_block(top=0.67, table=0.70, half_x=0.015, half_y=0.03, size=241, f=525.0):
+    """A depth image (size, size) of a table plane facing the camera at `table` metres and a
+    block centred on the optical axis whose top, at `top` metres, spans |x| <= half_x and
+    |y| <= half_y (camera frame, metres); the block's walls are out of sight."""
+    c = (size - 1) / 2
+    rows, cols = np.mgrid[0:size, 0:size]
+    on_top = (np.abs((cols - c) / f * top) <= half_x) & (np.abs((rows - c) / f * top) <= half_y)
+    return np.where(on_top, top, table), np.array([f, f, c, c])
+
+
+def test_free_space_check_knows_the_block_and_the_table():
+    depth, intr = _table_and_block()
+    c = float(intr[2])
+    grasps = ImageGrasps.make(
+        [[c, c], [c, c], [c, c], [c, c - 80], [c, c - 80]],
+        # across the 3 cm side, 1 cm and 2.5 cm below the top; along the 6 cm side; on the bare
+        # table 100 mm off the block, tips 8 mm above it and 7 mm into it
+        [0.0, 0.0, np.pi / 2, 0.0, 0.0],
+        [0.68, 0.695, 0.68, 0.68, 0.695])
+    # YuMi: fingers 25 to 37.5 mm from the centre, tips 12 mm past it; the palm 60 mm above them
+    np.testing.assert_array_equal(clear_of_surface(depth, intr, grasps, GRIPPER),
+                                  [True, False, False, True, False])
+    # the dataset's table clearance lets the tips touch the table by that much
+    np.testing.assert_array_equal(
+        clear_of_surface(depth, intr, grasps.subset([1, 4]), GRIPPER, clearance=0.005),
+        [False, False])
+    np.testing.assert_array_equal(
+        clear_of_surface(depth, intr, grasps.subset([1, 4]), GRIPPER, clearance=0.008),
+        [True, True])
+    # the palm's face is 60 mm above the grasp centre: it meets a tall block's top when the
+    # grasp is 70 mm below it, not when 50 mm
+    tall, _ = _table_and_block(top=0.60, table=0.70, half_x=0.015, half_y=0.015)
+    deep = ImageGrasps.make([[c, c], [c, c]], [0.0, 0.0], [0.65, 0.67])
+    np.testing.assert_array_equal(clear_of_surface(tall, intr, deep, GRIPPER), [True, False])
+
+
+def test_free_space_check_agrees_with_the_collision_checker(box_scene):
+    mesh, T, caster, cam, intr, depth = box_scene
+    grasps, _ = sample_image_grasps(depth, intr, 300, SamplerConfig(max_depth_offset=0.04),
+                                    GRIPPER.max_width, np.random.default_rng(0))
+    image = clear_of_surface(depth, intr, grasps, GRIPPER, GraspsConfig().table_clearance)
+    centers, _, rotations = lift_grasps(grasps, intr, cam, T)
+    executed = CollisionChecker(mesh, GRIPPER, GraspsConfig()).check_executed(centers, rotations, T)
+    assert len(grasps) > 50 and 0 < executed.sum() < len(grasps)
+    # what the image rejects meets the box or the table (the box hides nothing but its own
+    # underside); a few it passes still collide where only a pixel of an edge showed the box
+    assert (~image & executed).sum() <= 0.02 * len(grasps)
+    assert (image == executed).mean() >= 0.9
+
+
+def test_free_space_planning_never_scores_a_grasp_that_meets_the_block():
+    depth, intr = _table_and_block()
+    scored = []
+
+    def network(grasps):  # prefers the deepest grasp, as a careless network might
+        scored.append(grasps)
+        return grasps.depths - grasps.depths.min()
+
+    config = PlanConfig(free_space=True, sampler=SamplerConfig(max_depth_offset=0.04,
+                                                               min_dist_from_boundary=20))
+    plan = plan_grasp(depth, intr, network, config, GRIPPER.max_width, np.random.default_rng(0),
+                      policy="rank", gripper=GRIPPER, clearance=0.0)
+    seen = ImageGrasps.concat(scored)
+    assert clear_of_surface(depth, intr, seen, GRIPPER).all()
+    assert plan.evaluations == len(seen) < plan.candidates
+    assert clear_of_surface(depth, intr, plan.grasps(), GRIPPER)[0]
+    with pytest.raises(ValueError, match="gripper"):
+        plan_grasp(depth, intr, network, config, GRIPPER.max_width, np.random.default_rng(0))

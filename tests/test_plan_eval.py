@@ -143,6 +143,13 @@ def test_plan_eval_end_to_end(run, meshes, tmp_path, capsys):
     assert plan_main(args) == 0
     assert json.loads(capsys.readouterr().out)["policies"] == s
     assert (out / "trials.jsonl").read_text() == before
+    # so does one whose settings predate a config key that keeps its default
+    settings = json.loads((out / "settings.json").read_text())
+    del settings["config"]["plan"]["free_space"]
+    (out / "settings.json").write_text(json.dumps(settings))
+    assert plan_main(args) == 0
+    assert json.loads(capsys.readouterr().out)["policies"] == s
+    assert (out / "trials.jsonl").read_text() == before
 
 
 def test_plan_eval_refuses_training_objects(meshes):
@@ -264,3 +271,34 @@ def test_plan_grasp_fast_policy(run, scene, capsys):
                       "--policy", "fast", "--json"]) == 0
     plan = json.loads(capsys.readouterr().out)
     assert plan["policy"] == "fast" and 0 < plan["evaluations"] <= 100 + 2 * 50
+
+
+def test_plan_eval_with_free_space_plans_only_grasps_clear_of_the_image(run, meshes, tmp_path,
+                                                                        capsys):
+    from plan.config import load_eval_config
+    from plan.evaluate import load_heldout, trial_scene
+    from plan.grasps import clear_of_surface
+    from plan.model import load_planning_model
+
+    config = tmp_path / "eval.yaml"
+    config.write_text("oracle_candidates: 30\ngrid_trials: 1\n"
+                      "plan: {free_space: true, rank_samples: 40,"
+                      " cem: {num_seed_samples: 30, num_gmm_samples: 20}}\n")
+    out = tmp_path / "eval"
+    assert plan_main(["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "4",
+                      "--policy", "cem,rank,random", "--out", str(out), "--config", str(config),
+                      "--quality-samples", "10", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["policies"]["rank"]["mean_network_evaluations"] <= 40
+    model = load_planning_model(run, "cpu")
+    objects, _ = load_heldout(meshes, model)
+    seed = load_eval_config(config).seed
+    records = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    scored = [r for r in records if r["planned"] and r["policy"] in ("cem", "rank")
+              and r["predicted"] > 0]  # a grasp scored 0 is the check's: every candidate failed it
+    assert scored
+    clearance = model.build.grasps.table_clearance
+    for r in scored:
+        scene = trial_scene(r["trial"], objects, model, seed)
+        grasp = ImageGrasps.make([r["center"]], [r["angle"]], [r["depth"]])
+        assert clear_of_surface(scene.depth, scene.intr, grasp, model.build.gripper, clearance)[0]
