@@ -20,7 +20,9 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="plan", description="Plan grasps with a trained GQ-CNN.")
     sub = parser.add_subparsers(dest="command", required=True)
     g = sub.add_parser("grasp", help="plan one grasp on a depth image")
-    g.add_argument("--model", required=True, help="run folder written by train fit")
+    g.add_argument("--model", required=True,
+                   help="run folder written by train fit (a comma list: an ensemble, the mean "
+                        "of the runs' probabilities)")
     g.add_argument("--depth", required=True, help=".npy (metres) or 16-bit .png (millimetres)")
     g.add_argument("--intr", help="camera intrinsics, BerkeleyAutomation .intr JSON")
     for name in ("fx", "fy", "cx", "cy"):
@@ -39,7 +41,9 @@ def _parser() -> argparse.ArgumentParser:
                    "segmask.png")
     s.add_argument("--seed", type=int, default=0, help="stable pose and camera draw")
     e = sub.add_parser("eval", help="success of planned grasps in simulation on held-out meshes")
-    e.add_argument("--model", required=True, help="run folder written by train fit")
+    e.add_argument("--model", required=True,
+                   help="run folder written by train fit (a comma list: an ensemble, the mean "
+                        "of the runs' probabilities)")
     e.add_argument("--meshes", required=True, help="folder of meshes the model never saw")
     e.add_argument("--trials", type=int, required=True, help="trials (object t mod n each)")
     e.add_argument("--policy", default="cem,rank,random,oracle",

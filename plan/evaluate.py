@@ -309,7 +309,7 @@ def evaluate_policies(model: PlanningModel, meshes: str | Path, trials: int, pol
     out = Path(out)
     objects, skipped = load_heldout(meshes, model)
     out.mkdir(parents=True, exist_ok=True)
-    settings = {"model": str(model.run), "meshes": str(meshes), "policies": policies,
+    settings = {"model": model.name, "meshes": str(meshes), "policies": policies,
                 "config": config.to_dict(), "objects": [o.name for o in objects]}
     settings_path = out / "settings.json"
     trials_path = out / TRIALS_NAME
@@ -343,7 +343,7 @@ def evaluate_policies(model: PlanningModel, meshes: str | Path, trials: int, pol
             handle.flush()
             records.extend(new)
     records.sort(key=lambda r: (r["trial"], policies.index(r["policy"])))
-    report = {"model": str(model.run), "arch": model.arch, "meshes": str(meshes),
+    report = {"model": model.name, "arch": model.arch, "meshes": str(meshes),
               "objects": len(objects), "skipped": [{"name": n, "reason": r} for n, r in skipped],
               "trials": trials, "label_threshold": model.label_threshold,
               "quality_samples": config.quality_samples, "policies": summarise(records, policies),

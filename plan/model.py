@@ -9,7 +9,7 @@ planning crop is cut exactly as a training crop was (datagen.crops.crop_grasps).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +44,14 @@ class PlanningModel:
     device: torch.device
     # plan/inference.py paths built so far, by name (an export is made once per model)
     paths: dict = field(default_factory=dict, repr=False)
+    # an ensemble (`--model RUN,RUN,...`): the other runs, whose predictions are averaged with
+    # this one's; they share its dataset settings (crops, gripper, threshold)
+    members: tuple = ()
+
+    @property
+    def name(self) -> str:
+        """The run folder, or the comma list of an ensemble's."""
+        return ",".join(str(m.run) for m in (self, *self.members))
 
     def inference(self, path: str = "eager"):
         """The network's forward pass by inference path `path` (plan/inference.py
@@ -72,7 +80,12 @@ class PlanningModel:
                 inference: str | None = None) -> np.ndarray:
         """(n,) probability of a robust grasp for crops (n, S, S) and z (n,) in metres; by the
         network as loaded (inference None or "eager": unfolded, so that today's plans stay
-        bit for bit what they were), or by inference path `inference` (see `inference`)."""
+        bit for bit what they were), or by inference path `inference` (see `inference`). An
+        ensemble's is the mean of its runs' probabilities."""
+        if self.members:
+            alone = [m.predict(images, z, batch_size, inference)
+                     for m in (replace(self, members=()), *self.members)]
+            return np.mean(alone, axis=0)
         loaded = inference in (None, "eager")
         forward = self.network if loaded else self.inference(inference).forward
         out = []
@@ -95,7 +108,11 @@ class PlanningModel:
         return score
 
     def training_object_ids(self) -> set[int]:
-        """object_id of every object with a row on the training side of the run's split."""
+        """object_id of every object with a row on the training side of the run's split (of
+        any run of an ensemble)."""
+        if self.members:
+            return set().union(*(m.training_object_ids()
+                                 for m in (replace(self, members=()), *self.members)))
         from train.data import open_dataset
         from train.split import check_same_dataset, load_split, split_rows
 
@@ -123,7 +140,18 @@ def planning_crops(depth: np.ndarray, intr: np.ndarray, grasps: ImageGrasps, max
 
 def load_planning_model(run: str | Path, device: str = "auto") -> PlanningModel:
     """The run's best checkpoint in eval mode on `device` (train.config DEVICES: auto picks
-    cuda where available, as train does), with its dataset's settings."""
+    cuda where available, as train does), with its dataset's settings. A comma list of runs is
+    an ensemble: their mean probability scores a grasp; they must have been trained on datasets
+    of the same settings (crops, gripper, label threshold, physics)."""
+    runs = [r for r in str(run).split(",") if r.strip()] if "," in str(run) else [run]
+    if len(runs) > 1:
+        first, *others = (load_planning_model(r, device) for r in runs)
+        for other in others:
+            if other.build != first.build or other.out_size != first.out_size:
+                raise DatasetError(f"--model {other.run}: trained on a dataset of other settings "
+                                   f"than {first.run}'s; an ensemble's runs must share crops, "
+                                   "gripper and labels.")
+        return replace(first, members=tuple(others))
     run = Path(run)
     if not (run / "best.pt").is_file():
         raise DatasetError(f"--model {run}: no best.pt in it; give a run folder written by "

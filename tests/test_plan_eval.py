@@ -302,3 +302,24 @@ def test_plan_eval_with_free_space_plans_only_grasps_clear_of_the_image(run, mes
         scene = trial_scene(r["trial"], objects, model, seed)
         grasp = ImageGrasps.make([r["center"]], [r["angle"]], [r["depth"]])
         assert clear_of_surface(scene.depth, scene.intr, grasp, model.build.gripper, clearance)[0]
+
+
+def test_an_ensemble_scores_the_mean_of_its_runs(run, tmp_path, capsys):
+    from plan.model import load_planning_model
+
+    data = json.loads((run / "config.json").read_text())["data"]
+    other = tmp_path / "other"
+    assert train_main(["fit", "--data", data, "--split", "object", "--arch", "gqcnn2",
+                       "--batch-size", "16", "--workers", "0", "--device", "cpu", "--aug", "none",
+                       "--steps", "3", "--seed", "1", "--out", str(other)]) == 0
+    one, two = load_planning_model(run, "cpu"), load_planning_model(other, "cpu")
+    both = load_planning_model(f"{run},{other}", "cpu")
+    assert both.name == f"{run},{other}" and one.name == str(run)
+    rng = np.random.default_rng(0)
+    images = rng.uniform(0.6, 0.7, (5, 16, 16)).astype(np.float32)
+    z = rng.uniform(0.6, 0.7, 5).astype(np.float32)
+    expected = (one.predict(images, z) + two.predict(images, z)) / 2
+    np.testing.assert_allclose(both.predict(images, z), expected, rtol=1e-6)
+    assert not np.allclose(one.predict(images, z), two.predict(images, z))  # two networks
+    # the objects any run trained on are the ensemble's (the seeds' object splits differ)
+    assert both.training_object_ids() == one.training_object_ids() | two.training_object_ids()
