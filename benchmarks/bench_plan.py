@@ -9,7 +9,9 @@ seconds of a full plan with its split into crops, network and the rest (sampler,
 - cem: today's Dex-Net 2.0 cem (250 seeds + 3 x 50 mixture draws = up to 400 evaluations),
   eager float32, no segmask;
 - fast: the `fast` policy (100 seeds + 2 x 50 draws, draws kept on the object's mask, the best
-  of all scored) with its inference path (config fast_inference, "auto"), given the mask.
+  of all scored) with its inference path (config fast_inference, "auto"), given the mask;
+- cem+free, fast+free: the same with `free_space: true` (the depth image's free-space check
+  before the network; its time is in "rest").
 --paths adds the `fast` policy with each of those inference paths (plan/inference.py), for
 the table of paths x networks. The planners take turns on each scene, --rounds times (the median over scenes and rounds), so a
 change in the machine's load reaches both alike and their ratio holds on any machine.
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -101,14 +104,16 @@ def main():
         sample_image_grasps(d, k, 250, config.sampler, 0.05, np.random.default_rng(0))
         sampler_s.append(time.perf_counter() - t)
     print(f"sampler: median {np.median(sampler_s):.3f} s for up to 250 antipodal candidates")
-    # planner: (policy, inference path or None for the network as loaded, pass the mask)
-    planners = {"cem": ("cem", None, False),
-                "fast": ("fast", POLICIES["fast"].inference(config), True)}
+    # planner: (policy, inference path or None for the network as loaded, pass the mask,
+    # free-space check)
+    fast_path = POLICIES["fast"].inference(config)
+    planners = {"cem": ("cem", None, False, False), "fast": ("fast", fast_path, True, False),
+                "cem+free": ("cem", None, False, True), "fast+free": ("fast", fast_path, True, True)}
     for path in filter(None, args.paths.split(",")):
-        planners[f"fast:{path}"] = ("fast", path, True)
+        planners[f"fast:{path}"] = ("fast", path, True, False)
     for name, model in models.items():
         rates = {}
-        for planner, (_, inference, _) in planners.items():
+        for planner, (_, inference, _, _) in planners.items():
             model.predict(*model.crops(depth, intr, candidates), 256, inference)  # warm-up
             times = []
             for _ in range(3):
@@ -119,21 +124,21 @@ def main():
         rows = {planner: [] for planner in planners}
         for _ in range(args.rounds):
             for d, k, mask in views:
-                for planner, (policy, inference, masked) in planners.items():
+                for planner, (policy, inference, masked, free) in planners.items():
                     clock = {"crops": 0.0, "network": 0.0}
-                    plan = plan_grasp(d, k, timed_score(model, d, k, clock, inference), config,
-                                      0.05, np.random.default_rng(0),
+                    plan = plan_grasp(d, k, timed_score(model, d, k, clock, inference),
+                                      replace(config, free_space=free), 0.05, np.random.default_rng(0),
                                       mask if masked else None, policy=policy,
                                       gripper=model.build.gripper,
                                       clearance=model.build.grasps.table_clearance)
                     rows[planner].append((plan.seconds, plan.evaluations, clock["network"],
                                           clock["crops"]))
         cem_median = np.median([r[0] for r in rows["cem"]])
-        for planner, (_, inference, _) in planners.items():
+        for planner, (_, inference, _, _) in planners.items():
             seconds, evals, net, crops = (np.array(c) for c in zip(*rows[planner]))
             path = (model.inference(inference).path if inference not in (None, "eager")
                     else "eager (as loaded)")
-            print(f"{name:<14} {planner:<5} [{path}] {rates[planner]:6.0f} evaluations/s | plan: "
+            print(f"{name:<14} {planner:<9} [{path}] {rates[planner]:6.0f} evaluations/s | plan: "
                   f"median {np.median(seconds):.3f} s (min {seconds.min():.3f}, max "
                   f"{seconds.max():.3f}), {evals.mean():.0f} evaluations; network "
                   f"{np.median(net):.3f} s, crops {np.median(crops):.3f} s, rest "

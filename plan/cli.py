@@ -82,7 +82,8 @@ def _grasp(args: argparse.Namespace) -> int:
     inference = POLICIES[config.policy].inference(config)
     plan = plan_grasp(depth, intr, model.scorer(depth, intr, config.batch_size, inference),
                       config, model.max_width, np.random.default_rng(config.seed), segmask,
-                      gripper=model.build.gripper, clearance=model.build.grasps.table_clearance)
+                      gripper=model.build.gripper,
+                      clearance=model.build.grasps.table_clearance)
     note = model.paths[inference].note if inference in model.paths else None
     if note:
         print(f"plan grasp: {note}", file=sys.stderr)

@@ -213,7 +213,8 @@ def run_trial(trial: int, policies: list[str], objects: list[HeldOutObject],
                                                inference),
                                   config.plan, model.max_width, plan_rng, segmask,
                                   policy=policy, num_candidates=count,
-                                  gripper=model.build.gripper, clearance=model.build.grasps.table_clearance)
+                                  gripper=model.build.gripper,
+                                  clearance=model.build.grasps.table_clearance)
                 chosen, predicted = plan.grasps(), plan.quality
                 evaluations = network_evaluations = plan.evaluations
         except NoGraspFound:
