@@ -233,30 +233,38 @@ def test_missing_files_are_the_projects_errors(run, scene, meshes, tmp_path, cap
     assert picture.stat().st_size > 10_000
 
 
+def _small_eval(run, meshes, tmp_path, capsys, policies: str, yaml: str):
+    """A 4-trial `plan eval` of `policies` with the config `yaml`: (report, trial records, the
+    planning model, the held-out objects, the eval seed), to replay each trial's scene."""
+    from plan.config import load_eval_config
+    from plan.model import load_planning_model
+
+    config = tmp_path / "eval.yaml"
+    config.write_text(yaml)
+    out = tmp_path / "eval"
+    assert plan_main(["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "4",
+                      "--policy", policies, "--out", str(out), "--config", str(config),
+                      "--quality-samples", "10", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    model = load_planning_model(run, "cpu")
+    objects, _ = load_heldout(meshes, model)
+    records = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    return report, records, model, objects, load_eval_config(config).seed
+
+
 def test_plan_eval_with_the_segmask_keeps_fast_and_cem_draws_on_the_object(run, meshes,
                                                                             tmp_path, capsys):
     """segmask: true renders each trial's object mask and passes it; with segmask_tries the
     mixture draws off it are rejected, so every planned centre is on the object."""
-    from plan.config import load_eval_config
-    from plan.evaluate import load_heldout, object_mask, trial_scene
-    from plan.model import load_planning_model
+    from plan.evaluate import object_mask, trial_scene
     from plan.policy import on_segmask
 
-    config = tmp_path / "eval.yaml"
-    config.write_text("oracle_candidates: 30\ngrid_trials: 1\nsegmask: true\n"
-                      "plan: {cem: {num_seed_samples: 30, num_gmm_samples: 20, segmask_tries: 100},"
-                      " fast: {num_seed_samples: 20, num_gmm_samples: 10},"
-                      " sampler: {width_depth: object}}\n")
-    out = tmp_path / "eval"
-    assert plan_main(["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "4",
-                      "--policy", "fast,cem,oracle", "--out", str(out), "--config", str(config),
-                      "--quality-samples", "10", "--json"]) == 0
-    report = json.loads(capsys.readouterr().out)
+    report, records, model, objects, seed = _small_eval(
+        run, meshes, tmp_path, capsys, "fast,cem,oracle",
+        "oracle_candidates: 30\ngrid_trials: 1\nsegmask: true\n"
+        "plan: {cem: {num_seed_samples: 30, num_gmm_samples: 20, segmask_tries: 100},"
+        " fast: {num_seed_samples: 20, num_gmm_samples: 10}, sampler: {width_depth: object}}\n")
     assert report["policies"]["fast"]["mean_network_evaluations"] <= 20 + 2 * 10
-    model = load_planning_model(run, "cpu")
-    objects, _ = load_heldout(meshes, model)
-    seed = load_eval_config(config).seed
-    records = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
     planned = [r for r in records if r["planned"] and r["policy"] in ("fast", "cem")]
     assert planned
     for r in planned:
@@ -275,25 +283,15 @@ def test_plan_grasp_fast_policy(run, scene, capsys):
 
 def test_plan_eval_with_free_space_plans_only_grasps_clear_of_the_image(run, meshes, tmp_path,
                                                                         capsys):
-    from plan.config import load_eval_config
-    from plan.evaluate import load_heldout, trial_scene
+    from plan.evaluate import trial_scene
     from plan.grasps import clear_of_surface
-    from plan.model import load_planning_model
 
-    config = tmp_path / "eval.yaml"
-    config.write_text("oracle_candidates: 30\ngrid_trials: 1\n"
-                      "plan: {free_space: true, rank_samples: 40,"
-                      " cem: {num_seed_samples: 30, num_gmm_samples: 20}}\n")
-    out = tmp_path / "eval"
-    assert plan_main(["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "4",
-                      "--policy", "cem,rank,random", "--out", str(out), "--config", str(config),
-                      "--quality-samples", "10", "--json"]) == 0
-    report = json.loads(capsys.readouterr().out)
+    report, records, model, objects, seed = _small_eval(
+        run, meshes, tmp_path, capsys, "cem,rank,random",
+        "oracle_candidates: 30\ngrid_trials: 1\n"
+        "plan: {free_space: true, rank_samples: 40,"
+        " cem: {num_seed_samples: 30, num_gmm_samples: 20}}\n")
     assert report["policies"]["rank"]["mean_network_evaluations"] <= 40
-    model = load_planning_model(run, "cpu")
-    objects, _ = load_heldout(meshes, model)
-    seed = load_eval_config(config).seed
-    records = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
     scored = [r for r in records if r["planned"] and r["policy"] in ("cem", "rank")
               and r["predicted"] > 0]  # a grasp scored 0 is the check's: every candidate failed it
     assert scored
