@@ -35,7 +35,7 @@ def _with(config, key: str, value):
 TRAIN_BAD = {
     "split": "random", "arch": "resnet", "optimizer": "rmsprop", "device": "tpu",
     "class_weight": "inverse", "precision": "fp16", "aug": "sym,blur", "recipe": "fast",
-    "init": "xavier", "train_fraction": 1.0, "seed": -1, "lr_decay_epochs": -0.5,
+    "target": "quality", "init": "xavier", "train_fraction": 1.0, "seed": -1, "lr_decay_epochs": -0.5,
     "batch_size": 0, "lr_decay_steps": 0, "block_rows": 0, "window_batches": 0,
     "checkpoint_every": 0, "log_every": 0, "gp_grid": 0,
     "epochs": -1, "steps": -1, "workers": -1, "eval_every": -1, "max_train_ids": -1,
