@@ -254,8 +254,12 @@ def test_soft_targets_train_resume_exactly_and_are_scored_on_the_label(data, tmp
     assert _log(tmp_path / "hard")[0]["loss"] != whole[0]["loss"]
     assert _log(tmp_path / "hard")[0]["accuracy"] == whole[0]["accuracy"]
     # validation scores the 0/1 label: its positive rate is the side's share of labels 1
+    from train.split import load_split, split_rows
+
     final = json.loads((tmp_path / "whole" / "metrics.json").read_text())["final"]
-    assert 0.0 < final["positive_rate"] < 1.0
+    dataset = open_dataset(data)
+    _, val_rows = split_rows(dataset, load_split(tmp_path / "whole"))
+    assert final["positive_rate"] == pytest.approx(dataset.labels[val_rows].mean())
     (tmp_path / "bad.yaml").write_text("target: quality\n")
     message = _error(capsys, [*hard, "--config", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "bad")])
     assert "target" in message and "soft" in message
