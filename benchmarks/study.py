@@ -360,6 +360,8 @@ def study_steps(study: Study) -> list[Step]:
     cost = study.measured.get("plan", {}).get("s_per_trial", 2.0)
     plans = {run: i for i, run in enumerate(models)}
     planners = set(planner_models(cells))
+    seed_rank = {f"{kind}-{run.name}": b.seeds.index(run.seed) if run.seed in b.seeds else 0
+                 for run in runs for kind in ("train", "plan", "planner")}
     for run in runs:  # each run's plan evaluations right after it, while its model is here
         needs = (f"build-{run.data.name}", "measure-train") + (
             (f"build-{run.score_labels.name}",) if run.score_labels else ())
@@ -378,10 +380,13 @@ def study_steps(study: Study) -> list[Step]:
                               lambda r=run: plan_step(study, r, b.planner_trials,
                                                       b.planner_policies, tag="planner"),
                               trained, extra=True))
-    # Claim 9's runs and plans first (the planner's measure is wanted soonest); the sort is
-    # stable, so every step still follows the steps it needs.
+    # Claim 9's runs and plans first (the planner's measure is wanted soonest), then the first
+    # seed of every other run, then the second seed of each, and so on: a study stopped part
+    # way has a first reading of every claim before it repeats any. The sort is stable and a
+    # plan has its run's seed, so every step still follows the steps it needs.
     first = {f"{kind}-{r.name}" for r in planners for kind in ("train", "planner")}
-    steps.sort(key=lambda step: step.kind in ("train", "plan") and step.name not in first)
+    steps.sort(key=lambda step: (step.kind in ("train", "plan") and step.name not in first,
+                                 seed_rank.get(step.name, 0)))
     steps.append(Step("report", "report", 30, lambda: report_step(study, cells, models),
                       tuple(s.name for s in steps)))
     return steps

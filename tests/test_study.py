@@ -124,6 +124,14 @@ def test_plans_and_refusals(tmp_path):
     # the cpu budget is sized by its data, not by a machine's rates: 4 epochs a run, 3 trials
     assert "4.0 epochs of the main dataset's training side" in plan.stdout
     assert "3 plan eval trials per held-out object" in plan.stdout
+    # the first seed of every run before any second seed, each plan after its run
+    listed = [line.split()[0] for line in plan.stdout.splitlines()
+              if line.strip().startswith(("train-", "plan-"))]
+    seeds = [name.rsplit("-s", 1)[1] for name in listed]
+    assert seeds == sorted(seeds) and {"0", "1", "2"} <= set(seeds)
+    for i, name in enumerate(listed):
+        if name.startswith("plan-"):
+            assert "train-" + name[len("plan-"):] in listed[:i]
     hours = float(plan.stdout.split("estimated compute left: ")[1].split(" h")[0])
     assert hours > 1.0
     inside = _study(REPO / "runs" / "study", check=False)
