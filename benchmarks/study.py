@@ -360,7 +360,7 @@ def study_steps(study: Study) -> list[Step]:
     cost = study.measured.get("plan", {}).get("s_per_trial", 2.0)
     plans = {run: i for i, run in enumerate(models)}
     planners = set(planner_models(cells))
-    seed_rank = {f"{kind}-{run.name}": b.seeds.index(run.seed) if run.seed in b.seeds else 0
+    seed_rank = {f"{kind}-{run.name}": b.seeds.index(run.seed)
                  for run in runs for kind in ("train", "plan", "planner")}
     for run in runs:  # each run's plan evaluations right after it, while its model is here
         needs = (f"build-{run.data.name}", "measure-train") + (
