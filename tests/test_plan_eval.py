@@ -321,3 +321,69 @@ def test_an_ensemble_scores_the_mean_of_its_runs(run, tmp_path, capsys):
     assert not np.allclose(one.predict(images, z), two.predict(images, z))  # two networks
     # the objects any run trained on are the ensemble's (the seeds' object splits differ)
     assert both.training_object_ids() == one.training_object_ids() | two.training_object_ids()
+
+
+def _candidates_module():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "plan_candidates.py"
+    spec = importlib.util.spec_from_file_location("plan_candidates", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_candidate_tables_hold_rank50s_candidates_and_pick(run, meshes, tmp_path, capsys):
+    """benchmarks/plan_candidates.py draws rank50's candidates: the best-scored of its first 50
+    is the grasp `plan eval --policy rank50` planned, trial by trial; a rerun recomputes nothing."""
+    candidates = _candidates_module()
+    evaluated = tmp_path / "eval"
+    assert plan_main(["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "4",
+                      "--policy", "rank50", "--out", str(evaluated), "--quality-samples", "10"]) == 0
+    out = tmp_path / "cands"
+    args = ["--model", str(run), "--meshes", str(meshes), "--trials", "4", "--out", str(out),
+            "--candidates", "70", "--samples", "10"]
+    assert candidates.main(args) == 0
+    records = [json.loads(line) for line in (evaluated / "trials.jsonl").read_text().splitlines()]
+    for r in records:
+        with np.load(out / "trials" / f"{r['trial']:05d}.npz") as t:
+            assert len(t["scores"][0]) > 0
+            best = int(np.argmax(t["scores"][0][:50]))
+            np.testing.assert_allclose(t["centers"][best], r["center"])
+            assert t["angles"][best] == pytest.approx(r["angle"])
+            assert t["depths"][best] == pytest.approx(r["depth"])
+            assert t["scores"][0][best] == pytest.approx(r["predicted"], rel=1e-5)
+    rep = json.loads((out / "report.json").read_text())
+    for k, oracle in rep["oracle"].items():  # no scorer beats a success among the first K
+        assert rep["models"][str(run)]["best_of"][k]["success"] <= oracle
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "trials").iterdir()}
+    assert candidates.main(args) == 0
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "trials").iterdir()} == before
+    assert json.loads((out / "report.json").read_text()) == rep
+
+
+def test_candidate_report_on_known_tables():
+    """Two trials by hand: picks with and without the free-space check, the oracle and random
+    at K, and the AUCs pooled and within a trial."""
+    candidates = _candidates_module()
+
+    def table(scores, free, quality, clear):
+        return {"scores": np.array([scores]), "collision_free": np.array(free),
+                "robust_quality": np.array(quality), "clear": np.array(clear)}
+
+    tables = [table([0.9, 0.2, 0.5], [False, True, True], [0.0, 0.004, 0.001],
+                    [False, True, True]),
+              table([0.1, 0.8], [True, True], [0.0015, 0.003], [True, True])]
+    rep = candidates.report(tables, ["net"], 0.002)
+    m = rep["models"]["net"]
+    # trial 1 picks the colliding 0.9 (the check turns it to the 0.5 that holds too little);
+    # trial 2 picks the 0.8 that succeeds
+    assert m["best_of"]["10"]["success"] == 0.5 and m["best_of"]["10"]["collides"] == 0.5
+    assert m["best_of_with_check"]["10"]["success"] == 0.5
+    assert m["best_of_with_check"]["10"]["holds_below"] == 0.5
+    assert rep["oracle"]["10"] == 1.0
+    assert rep["random"]["10"] == pytest.approx((1 / 3 + 1 / 2) / 2)
+    # successes score 0.2 and 0.8 against 0.9, 0.5, 0.1: 3 of 6 pairs in order
+    assert m["auc_success"] == pytest.approx(0.5)
+    assert m["mean_within_trial_auc"] == pytest.approx(0.5)  # trial 1: 0, trial 2: 1
+    assert rep["candidate_success_rate"] == pytest.approx(2 / 5)

@@ -1,0 +1,300 @@
+"""Where a planner loses to the oracle: every candidate of `plan eval`'s trials, scored by one
+or more networks and judged by the physics.
+
+`plan eval` reports what each policy picked; this script keeps what each policy chose from. For
+each trial (the same scenes as `plan eval --seed`) it draws the candidates `rank50` draws (the
+sampler with rank50's planning seed, so the first 50 are exactly rank50's candidates and its
+pick is the best-scored of them), scores all of them with every model, runs the image's
+free-space check (`plan: {free_space: true}`) on them, and judges every one as `plan eval` judges
+a planned grasp: collision with gripper and table, robust quality by `--samples` perturbations,
+success above the models' label threshold. From that table it reports, per model (and their
+mean, when several are given):
+
+- AUC of the score for success over all candidates, over the collision-free ones (does the
+  network tell grasps that hold from grasps that slip?), and the mean AUC within a trial (what
+  ranking needs: one scene's candidates against each other);
+- the success of the best-scored candidate among the first K (K = 50 is `rank50`), with and
+  without the free-space check, beside the best any scorer could do (a success among the first
+  K: the oracle at K) and a random pick (the candidates' success rate);
+- why the best-scored pick failed (it collides, or holds at or below the threshold);
+- success against the predicted probability on candidates (the network's calibration where it
+  plans, not on its test rows).
+
+    python benchmarks/plan_candidates.py --model RUN[,RUN...] --meshes HELDOUT --trials 180 \\
+        --out DIR [--candidates 250] [--samples 100] [--config eval.yaml]
+
+Resumable: each trial's table is DIR/trials/NNNNN.npz, written whole or not at all, and a rerun
+with the same arguments scores only the trials that are missing. DIR/report.json and
+DIR/candidates.png hold the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from datagen.atomic import atomic_write  # noqa: E402
+from plan.config import load_eval_config  # noqa: E402
+from plan.evaluate import (_policy_key, grasp_outcomes, load_heldout,  # noqa: E402
+                           trial_scene)
+from plan.grasps import SurfaceCheck, sample_image_grasps, surface_depth  # noqa: E402
+from train.metrics import roc_auc  # noqa: E402
+
+TOP_K = (10, 50, 250)
+BINS = np.linspace(0.0, 1.0, 11)
+
+
+def candidate_table(trial: int, objects, models, config, num_candidates: int,
+                    num_samples: int) -> dict[str, np.ndarray]:
+    """One trial's candidates (rank50's draws), each model's score, the free-space check and
+    the physics' verdict on each. Arrays of length n (scores: (models, n))."""
+    first = models[0]
+    scene = trial_scene(trial, objects, first, config.seed)
+    obj = objects[scene.object_index]
+    plan_rng = np.random.default_rng([config.seed, trial, 1, _policy_key("rank50")])
+    candidates, _ = sample_image_grasps(scene.depth, scene.intr, num_candidates,
+                                        config.plan.sampler, first.max_width, plan_rng, None)
+    n = len(candidates)
+    scores = np.zeros((len(models), n), np.float32)
+    clear = np.zeros(n, bool)
+    free = robust = found = np.zeros(n)
+    if n:
+        for i, model in enumerate(models):
+            scores[i] = model.scorer(scene.depth, scene.intr, config.plan.batch_size)(candidates)
+        build = first.build
+        clear = SurfaceCheck(scene.depth, scene.intr, build.gripper,
+                             build.grasps.table_clearance)(candidates)
+        outcome_rng = np.random.default_rng([config.seed, trial, 2, _policy_key("candidates")])
+        free, robust, found, _, _ = grasp_outcomes(candidates, scene, obj, first, num_samples,
+                                                   outcome_rng)
+    offset = candidates.depths - surface_depth(scene.depth, candidates.centers,
+                                               config.plan.sampler.depth_window)
+    return {"trial": np.int64(trial), "object_index": np.int64(scene.object_index),
+            "pose_index": np.int64(scene.pose_index), "scores": scores, "clear": clear,
+            "collision_free": np.asarray(free, bool), "robust_quality": np.asarray(robust, float),
+            "contacts_found": np.asarray(found, bool), "depth_offset": offset,
+            "centers": candidates.centers, "angles": candidates.angles,
+            "depths": candidates.depths}
+
+
+def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidates: int,
+               num_samples: int, progress: bool = True) -> list[dict]:
+    """Every trial's table, computing the missing ones into out/trials/."""
+    from tqdm import tqdm
+
+    objects, _ = load_heldout(meshes, models[0])
+    for model in models[1:]:
+        load_heldout(meshes, model)  # refuses a mesh any of the models trained on
+        # the scenes are drawn with the first model's camera settings (one image a trial, so
+        # images_per_pose plays no part)
+        if replace(model.build.render, images_per_pose=1) != replace(models[0].build.render,
+                                                                      images_per_pose=1):
+            raise SystemExit(f"--model {model.run}: rendered with other camera settings than "
+                             f"{models[0].run}; give models of datasets built alike.")
+    settings = {"models": [str(m.run) for m in models], "meshes": str(meshes),
+                "candidates": num_candidates, "samples": num_samples,
+                "config": config.to_dict(), "objects": [o.name for o in objects]}
+    out.mkdir(parents=True, exist_ok=True)
+    settings_path = out / "settings.json"
+    if settings_path.is_file() and json.loads(settings_path.read_text()) != settings:
+        raise SystemExit(f"--out {out} holds candidates of other settings (models, meshes, "
+                         "candidates, samples or config); use a new --out or the same arguments.")
+    settings_path.write_text(json.dumps(settings, indent=2))
+    folder = out / "trials"
+    folder.mkdir(exist_ok=True)
+    tables = []
+    for trial in tqdm(range(trials), disable=not progress, desc="trials", unit="trial"):
+        path = folder / f"{trial:05d}.npz"
+        if not path.is_file():
+            table = candidate_table(trial, objects, models, config, num_candidates, num_samples)
+            with atomic_write(path) as tmp, open(tmp, "wb") as handle:
+                np.savez(handle, **table)
+        with np.load(path) as data:
+            tables.append({k: data[k] for k in data.files})
+    return tables
+
+
+def _pick_outcomes(tables, scorer, success_of, k: int, check: bool) -> dict:
+    """The best-scored of each trial's first k candidates (behind the free-space check when
+    `check`: a grasp it refuses scores 0, as plan_grasp's FreeSpaceScore does)."""
+    picks = {"success": 0, "collides": 0, "holds_below": 0, "planned": 0, "quality": []}
+    for t in tables:
+        score = scorer(t)[:k]
+        if len(score) == 0:
+            continue
+        if check:
+            score = np.where(t["clear"][:k], score, 0.0)
+        best = int(np.argmax(score))
+        picks["planned"] += 1
+        picks["quality"].append(float(t["robust_quality"][best]))
+        if success_of(t)[best]:
+            picks["success"] += 1
+        elif not t["collision_free"][best]:
+            picks["collides"] += 1
+        else:
+            picks["holds_below"] += 1
+    n = len(tables)
+    quality = picks.pop("quality")
+    return {**{key: value / n for key, value in picks.items()},
+            "mean_robust_quality": float(np.mean(quality)) if quality else None}
+
+
+def _mean_within_auc(tables, scorer, success_of, mask_of=None) -> tuple[float, int]:
+    aucs = []
+    for t in tables:
+        keep = np.ones(len(t["clear"]), bool) if mask_of is None else mask_of(t)
+        y, s = success_of(t)[keep], scorer(t)[keep]
+        if 0 < y.sum() < len(y):
+            aucs.append(roc_auc(y, s))
+    return (float(np.mean(aucs)) if aucs else float("nan")), len(aucs)
+
+
+def report(tables: list[dict], names: list[str], threshold: float) -> dict:
+    """The figures of the module docstring from the per-trial tables."""
+    def success_of(t):
+        return t["collision_free"] & (t["robust_quality"] > threshold)
+
+    scorers = {name: (lambda t, i=i: t["scores"][i]) for i, name in enumerate(names)}
+    if len(names) > 1:
+        scorers["mean of the models"] = lambda t: t["scores"].mean(0)
+    pooled = {key: np.concatenate([t[key] for t in tables])
+              for key in ("collision_free", "robust_quality", "clear")}
+    success = pooled["collision_free"] & (pooled["robust_quality"] > threshold)
+    n_trials = len(tables)
+    counts = [len(t["clear"]) for t in tables]
+    out = {"trials": n_trials, "threshold": threshold, "candidates": int(sum(counts)),
+           "candidates_per_trial": float(np.mean(counts)) if counts else 0.0,
+           "candidate_success_rate": float(success.mean()) if len(success) else None,
+           "candidate_collision_free_rate": float(pooled["collision_free"].mean())
+           if len(success) else None,
+           "check_clear_rate": float(pooled["clear"].mean()) if len(success) else None,
+           "oracle": {}, "random": {}, "models": {}}
+    for k in TOP_K:
+        out["oracle"][str(k)] = float(np.mean([success_of(t)[:k].any() for t in tables]))
+        out["random"][str(k)] = float(np.mean([success_of(t)[:k].mean() for t in tables
+                                               if len(t["clear"])]))
+    free = pooled["collision_free"]
+    for name, scorer in scorers.items():
+        score = np.concatenate([scorer(t) for t in tables])
+        within, n_within = _mean_within_auc(tables, scorer, success_of)
+        within_free, _ = _mean_within_auc(tables, scorer, success_of,
+                                          lambda t: t["collision_free"])
+        rates, edges = [], []
+        for lo, hi in zip(BINS[:-1], BINS[1:]):
+            inside = (score >= lo) & ((score < hi) | (hi == 1.0))
+            rates.append({"bin": [float(lo), float(hi)], "candidates": int(inside.sum()),
+                          "success_rate": float(success[inside].mean()) if inside.any() else None,
+                          "collision_free_rate": float(free[inside].mean())
+                          if inside.any() else None})
+            edges.append(lo)
+        out["models"][name] = {
+            "auc_success": roc_auc(success, score),
+            "auc_success_collision_free": roc_auc(success[free], score[free]),
+            "auc_collision_free": roc_auc(free, score),
+            "mean_within_trial_auc": within, "trials_with_both": n_within,
+            "mean_within_trial_auc_collision_free": within_free,
+            "best_of": {str(k): _pick_outcomes(tables, scorer, success_of, k, False)
+                        for k in TOP_K},
+            "best_of_with_check": {str(k): _pick_outcomes(tables, scorer, success_of, k, True)
+                                   for k in TOP_K},
+            "by_predicted": rates}
+    return out
+
+
+def print_report(rep: dict) -> None:
+    print(f"{rep['trials']} trials, {rep['candidates']} candidates "
+          f"({rep['candidates_per_trial']:.0f} a trial): {100 * rep['candidate_success_rate']:.1f}%"
+          f" succeed, {100 * rep['candidate_collision_free_rate']:.1f}% collision-free, "
+          f"{100 * rep['check_clear_rate']:.1f}% pass the free-space check")
+    ks = [str(k) for k in TOP_K]
+    print("oracle (a success among the first K): "
+          + ", ".join(f"K={k} {100 * rep['oracle'][k]:.1f}%" for k in ks))
+    print("random pick among the first K:        "
+          + ", ".join(f"K={k} {100 * rep['random'][k]:.1f}%" for k in ks))
+    print(f"{'model':40s} {'AUC':>6} {'AUC cf':>6} {'in-trial':>8} {'in cf':>6}  "
+          + " ".join(f"{'best@' + k:>8}" for k in ks) + "  "
+          + " ".join(f"{'+chk@' + k:>8}" for k in ks) + "  collides  holds<=thr (@50)")
+    for name, m in rep["models"].items():
+        b, c = m["best_of"], m["best_of_with_check"]
+        print(f"{Path(name).name[-40:]:40s} {m['auc_success']:6.3f} "
+              f"{m['auc_success_collision_free']:6.3f} {m['mean_within_trial_auc']:8.3f} "
+              f"{m['mean_within_trial_auc_collision_free']:6.3f}  "
+              + " ".join(f"{100 * b[k]['success']:7.1f}%" for k in ks) + "  "
+              + " ".join(f"{100 * c[k]['success']:7.1f}%" for k in ks)
+              + f"  {100 * b['50']['collides']:7.1f}%  {100 * b['50']['holds_below']:7.1f}%")
+
+
+def draw(path: Path, rep: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for name, m in rep["models"].items():
+        mids = [np.mean(r["bin"]) for r in m["by_predicted"] if r["success_rate"] is not None]
+        rates = [r["success_rate"] for r in m["by_predicted"] if r["success_rate"] is not None]
+        axes[0].plot(mids, rates, "o-", label=Path(name).name[-32:])
+        ks = [int(k) for k in m["best_of"]]
+        axes[1].plot(ks, [m["best_of"][str(k)]["success"] for k in ks], "o-",
+                     label=Path(name).name[-32:])
+    axes[0].plot([0, 1], [0, 1], "k:", lw=1)
+    axes[0].set(xlabel="predicted probability (bin centre)", ylabel="candidates that succeed",
+                title="success against prediction, on the planner's candidates")
+    ks = [int(k) for k in rep["oracle"]]
+    axes[1].plot(ks, [rep["oracle"][str(k)] for k in ks], "k--", label="oracle")
+    axes[1].plot(ks, [rep["random"][str(k)] for k in ks], "k:", label="random")
+    axes[1].set(xscale="log", xlabel="candidates K", ylabel="success of the pick",
+                title="best-scored of the first K candidates", ylim=(0, 1))
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from plan.model import load_planning_model
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--model", required=True, help="run folder, or a comma list of them")
+    parser.add_argument("--meshes", required=True, help="held-out mesh folder")
+    parser.add_argument("--trials", type=int, required=True)
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--candidates", type=int, default=250,
+                        help="candidates drawn a trial (default 250, the oracle's)")
+    parser.add_argument("--samples", type=int,
+                        help="perturbations of each candidate's robust quality (default the "
+                             "config's quality_samples, 100: plan eval's judge)")
+    parser.add_argument("--config", help="YAML of plan eval keys (plan/config.py EvalConfig)")
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args(argv)
+    if args.trials < 1 or args.candidates < 1:
+        parser.error("--trials and --candidates take a whole number of at least 1.")
+    config = load_eval_config(args.config)
+    samples = args.samples or config.quality_samples
+    models = [load_planning_model(run, args.device) for run in args.model.split(",") if run]
+    thresholds = {m.label_threshold for m in models}
+    if len(thresholds) > 1:
+        parser.error(f"--model: the runs' datasets have other label thresholds {thresholds}; "
+                     "give models trained at one threshold.")
+    out = Path(args.out)
+    tables = run_tables(models, args.meshes, args.trials, out, config, args.candidates, samples)
+    rep = report(tables, [str(m.run) for m in models], models[0].label_threshold)
+    (out / "report.json").write_text(json.dumps(rep, indent=2))
+    draw(out / "candidates.png", rep)
+    print_report(rep)
+    print(f"wrote {out / 'report.json'} and {out / 'candidates.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
