@@ -15,6 +15,9 @@ from plan.images import InputError
 from plan.policy import POLICIES
 from train.config import DEVICES
 
+FREE_SPACE_HELP = ("score 0, without the network, a grasp whose gripper meets a surface the "
+                   "depth image shows (the config's free_space; docs/planning.md)")
+
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="plan", description="Plan grasps with a trained GQ-CNN.")
@@ -31,6 +34,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--policy", choices=tuple(POLICIES), help="default: cem (Dex-Net 2.0)")
     g.add_argument("--config", help="YAML file of plan config keys (plan/config.py PlanConfig)")
     g.add_argument("--seed", type=int)
+    g.add_argument("--free-space", dest="free_space", action=argparse.BooleanOptionalAction,
+                   help=FREE_SPACE_HELP)
     g.add_argument("--out", help="PNG to draw the grasp on the depth image")
     g.add_argument("--json", action="store_true", help="print the grasp as JSON")
     g.add_argument("--device", choices=DEVICES, default="auto",
@@ -54,6 +59,8 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int)
     e.add_argument("--quality-samples", dest="quality_samples", type=int,
                    help="perturbations per robust quality of a planned grasp (default 100)")
+    e.add_argument("--free-space", dest="free_space", action=argparse.BooleanOptionalAction,
+                   help=FREE_SPACE_HELP)
     e.add_argument("--json", action="store_true", help="print the report as JSON")
     e.add_argument("--device", choices=DEVICES, default="auto",
                    help="auto (cuda if available, as train) | cpu | cuda")
@@ -70,7 +77,8 @@ def _grasp(args: argparse.Namespace) -> int:
 
     if args.out and Path(args.out).is_dir():
         raise InputError(f"--out {args.out}: is a folder; give the path of a PNG file to write.")
-    overrides = {k: getattr(args, k) for k in ("policy", "seed") if getattr(args, k) is not None}
+    overrides = {k: getattr(args, k) for k in ("policy", "seed", "free_space")
+                 if getattr(args, k) is not None}
     config = load_plan_config(args.config, overrides)
     depth = read_depth(args.depth)
     values = (args.fx, args.fy, args.cx, args.cy)
@@ -154,6 +162,8 @@ def _eval(args: argparse.Namespace) -> int:
     check_value("--trials", args.trials, integer_at_least(1))
     overrides = {k: getattr(args, k) for k in ("seed", "quality_samples")
                  if getattr(args, k) is not None}
+    if args.free_space is not None:
+        overrides["plan"] = {"free_space": args.free_space}
     config = load_eval_config(args.config, overrides)
     policies = parse_policies(args.policy)
     model = load_planning_model(args.model, args.device)

@@ -82,8 +82,9 @@ class EvalConfig:
 
 
 # The flags of `plan grasp` and of `plan eval` that set each key, named beside it in errors.
-GRASP_FLAGS = {"policy": "--policy", "seed": "--seed"}
-EVAL_FLAGS = {"seed": "--seed", "quality_samples": "--quality-samples"}
+GRASP_FLAGS = {"policy": "--policy", "seed": "--seed", "free_space": "--free-space"}
+EVAL_FLAGS = {"seed": "--seed", "quality_samples": "--quality-samples",
+              "plan.free_space": "--free-space"}
 
 _SHARE: Rule = (lambda v: 0 < v <= 1, "a number in (0, 1]")
 # Every range and enum of a plan config, by key (datagen.config's grammar and rule makers).

@@ -387,3 +387,41 @@ def test_candidate_report_on_known_tables():
     assert m["auc_success"] == pytest.approx(0.5)
     assert m["mean_within_trial_auc"] == pytest.approx(0.5)  # trial 1: 0, trial 2: 1
     assert rep["candidate_success_rate"] == pytest.approx(2 / 5)
+
+
+def test_free_space_flag_sets_and_overrides_the_configs_key(run, scene, meshes, tmp_path,
+                                                            capsys):
+    """`--free-space` turns the check on (the grasp planned is clear of the image's surfaces, and
+    fewer grasps reach the network than were drawn); `--no-free-space` wins over a config's
+    free_space: true, and plan eval records the flag's value in settings.json."""
+    from plan.grasps import clear_of_surface
+    from plan.images import inpaint, read_intrinsics
+    from plan.model import load_planning_model
+
+    args = ["grasp", "--model", str(run), "--depth", str(scene / "depth.npy"),
+            "--intr", str(scene / "camera.intr"), "--policy", "rank", "--json"]
+    assert plan_main([*args, "--free-space"]) == 0
+    checked = json.loads(capsys.readouterr().out)
+    depth = inpaint(np.load(scene / "depth.npy"), 0.5)
+    intr = read_intrinsics(scene / "camera.intr", None, depth.shape)
+    model = load_planning_model(run, "cpu")
+    grasp = ImageGrasps.make([[checked["center_px"]["row"], checked["center_px"]["col"]]],
+                             [checked["angle_rad"]], [checked["depth_m"]])
+    assert clear_of_surface(depth, intr, grasp, model.build.gripper,
+                            model.build.grasps.table_clearance)[0]
+    assert checked["evaluations"] < checked["candidates"]
+    config = tmp_path / "fs.yaml"
+    config.write_text("free_space: true\n")
+    assert plan_main([*args, "--config", str(config), "--no-free-space"]) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert plain["evaluations"] == plain["candidates"]
+    for flag, expected in (("--no-free-space", False), ("--free-space", True)):
+        out = tmp_path / f"eval{flag}"
+        config.write_text(f"oracle_candidates: 10\ngrid_trials: 1\n"
+                          f"plan: {{free_space: {str(not expected).lower()}, rank_samples: 10}}\n")
+        assert plan_main(["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "1",
+                          "--policy", "rank", "--out", str(out), "--config", str(config),
+                          "--quality-samples", "5", flag]) == 0
+        settings = json.loads((out / "settings.json").read_text())
+        assert settings["config"]["plan"]["free_space"] is expected
+    capsys.readouterr()
