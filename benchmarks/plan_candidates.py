@@ -43,12 +43,32 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from datagen.atomic import atomic_write  # noqa: E402
 from plan.config import load_eval_config  # noqa: E402
 from plan.evaluate import (_policy_key, grasp_outcomes, load_heldout,  # noqa: E402
-                           trial_scene)
+                           object_mask, trial_scene)
 from plan.grasps import SurfaceCheck, sample_image_grasps, surface_depth  # noqa: E402
 from train.metrics import roc_auc  # noqa: E402
 
 TOP_K = (10, 50, 250)
 BINS = np.linspace(0.0, 1.0, 11)
+
+
+FEATURES = ("centroid_distance", "axis_alignment")
+
+
+def image_features(scene, centers: np.ndarray, angles: np.ndarray) -> dict[str, np.ndarray]:
+    """What the image alone says of each grasp's place on the object: the distance of its centre
+    from the centroid of the object's pixels over the square root of their count (0 at the
+    centre, about 0.5 at the rim of a round object), and |cos| of the angle between its jaw axis
+    and the pixels' major axis (0: the jaws close across the object's long side)."""
+    mask = object_mask(scene)
+    rows, cols = np.nonzero(mask)
+    if len(rows) < 2:
+        return {"centroid_distance": np.full(len(centers), np.nan),
+                "axis_alignment": np.full(len(centers), np.nan)}
+    centroid = np.array([rows.mean(), cols.mean()])
+    _, vectors = np.linalg.eigh(np.cov(np.stack([rows, cols])))
+    jaw = np.stack([np.sin(angles), np.cos(angles)], 1)  # (row, col), as the sampler's angles
+    return {"centroid_distance": np.linalg.norm(centers - centroid, axis=1) / np.sqrt(len(rows)),
+            "axis_alignment": np.abs(jaw @ vectors[:, -1])}
 
 
 def candidate_table(trial: int, objects, models, config, num_candidates: int,
@@ -81,7 +101,8 @@ def candidate_table(trial: int, objects, models, config, num_candidates: int,
             "collision_free": np.asarray(free, bool), "robust_quality": np.asarray(robust, float),
             "contacts_found": np.asarray(found, bool), "depth_offset": offset,
             "centers": candidates.centers, "angles": candidates.angles,
-            "depths": candidates.depths}
+            "depths": candidates.depths,
+            **image_features(scene, candidates.centers, candidates.angles)}
 
 
 def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidates: int,
@@ -117,7 +138,13 @@ def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidat
             with atomic_write(path) as tmp, open(tmp, "wb") as handle:
                 np.savez(handle, **table)
         with np.load(path) as data:
-            tables.append({k: data[k] for k in data.files})
+            table = {k: data[k] for k in data.files}
+        if any(name not in table for name in FEATURES):  # a table from before the features
+            scene = trial_scene(trial, objects, models[0], config.seed)
+            table.update(image_features(scene, table["centers"], table["angles"]))
+            with atomic_write(path) as tmp, open(tmp, "wb") as handle:
+                np.savez(handle, **table)
+        tables.append(table)
     return tables
 
 
@@ -154,6 +181,68 @@ def _mean_within_auc(tables, scorer, success_of, mask_of=None) -> tuple[float, i
         if 0 < y.sum() < len(y):
             aucs.append(roc_auc(y, s))
     return (float(np.mean(aucs)) if aucs else float("nan")), len(aucs)
+
+
+DISTANCE_BINS = (0.0, 0.1, 0.2, 0.3, 0.5, np.inf)
+ALIGNMENT_BINS = (0.0, 0.3, 0.7, 0.9, 1.0 + 1e-9)
+RERANK_K = 50
+
+
+def _by_feature(tables, success_of, key: str, edges) -> list[dict]:
+    """Success of the collision-free candidates in bins of an image feature."""
+    value = np.concatenate([t[key] for t in tables])
+    free = np.concatenate([t["collision_free"] for t in tables])
+    success = np.concatenate([success_of(t) for t in tables])
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        inside = free & (value >= lo) & (value < hi)
+        rows.append({"bin": [float(lo), float(min(hi, 1e9))], "collision_free": int(inside.sum()),
+                     "success_rate": float(success[inside].mean()) if inside.any() else None})
+    return rows
+
+
+def _rerank_inputs(t, scorer, k: int) -> np.ndarray:
+    """(n, 6): the score's logit, the image features, the depth offset (cm), the free-space
+    check, and 1: what a second-stage ranker may use."""
+    score = np.clip(scorer(t)[:k], 1e-4, 1 - 1e-4)
+    return np.stack([np.log(score / (1 - score)), t["centroid_distance"][:k],
+                     t["axis_alignment"][:k], 100 * t["depth_offset"][:k],
+                     t["clear"][:k].astype(float), np.ones(len(score))], 1)
+
+
+def _fit_logistic(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    from scipy.optimize import minimize
+
+    def loss(w):
+        z = x @ w
+        return np.mean(np.logaddexp(0, z) - y * z) + 1e-3 * float(w[:-1] @ w[:-1])
+
+    return minimize(loss, np.zeros(x.shape[1]), method="L-BFGS-B").x
+
+
+def rerank(tables, scorer, success_of, k: int = RERANK_K) -> dict:
+    """Does the image hold more than the score? A logistic regression of success on the score
+    and the image's cues (`_rerank_inputs`), fitted on the candidates of the objects of one
+    parity of object_index and ranking the other's (and the other way round), against the
+    score alone: the success of the best of each trial's first k, over all trials."""
+    usable = [t for t in tables if len(t["clear"]) and np.isfinite(t["centroid_distance"]).all()]
+    halves = [[t for t in usable if int(t["object_index"]) % 2 == side] for side in (0, 1)]
+    if not all(halves):
+        return {}
+    pairs, weights = [], []
+    for fit_on, rank_on in ((halves[0], halves[1]), (halves[1], halves[0])):
+        w = _fit_logistic(np.concatenate([_rerank_inputs(t, scorer, k) for t in fit_on]),
+                          np.concatenate([success_of(t)[:k] for t in fit_on]).astype(float))
+        weights.append(w.tolist())
+        pairs += [(bool(success_of(t)[:k][int(np.argmax(scorer(t)[:k]))]),
+                   bool(success_of(t)[:k][int(np.argmax(_rerank_inputs(t, scorer, k) @ w))]))
+                  for t in rank_on]
+    alone, reranked = np.array(pairs).T
+    return {"k": k, "trials": len(usable), "score_alone": float(alone.mean()),
+            "reranked": float(reranked.mean()), "gained": int((reranked & ~alone).sum()),
+            "lost": int((alone & ~reranked).sum()), "weights": weights,
+            "inputs": ["logit(score)", "centroid_distance", "axis_alignment",
+                       "depth_offset_cm", "clear", "bias"]}
 
 
 def report(tables: list[dict], names: list[str], threshold: float) -> dict:
@@ -205,6 +294,16 @@ def report(tables: list[dict], names: list[str], threshold: float) -> dict:
             "best_of_with_check": {str(k): _pick_outcomes(tables, scorer, success_of, k, True)
                                    for k in TOP_K},
             "by_predicted": rates}
+    if all(all(name in t for name in FEATURES) for t in tables):
+        out["by_centroid_distance"] = _by_feature(tables, success_of, "centroid_distance",
+                                                  DISTANCE_BINS)
+        out["by_axis_alignment"] = _by_feature(tables, success_of, "axis_alignment",
+                                               ALIGNMENT_BINS)
+        out["centroid_distance_within_trial_auc_collision_free"] = _mean_within_auc(
+            tables, lambda t: -t["centroid_distance"], success_of,
+            lambda t: t["collision_free"])[0]
+        for name, scorer in scorers.items():
+            out["models"][name]["rerank"] = rerank(tables, scorer, success_of)
     return out
 
 
@@ -223,12 +322,33 @@ def print_report(rep: dict) -> None:
           + " ".join(f"{'+chk@' + k:>8}" for k in ks) + "  collides  holds<=thr (@50)")
     for name, m in rep["models"].items():
         b, c = m["best_of"], m["best_of_with_check"]
-        print(f"{Path(name).name[-40:]:40s} {m['auc_success']:6.3f} "
+        print(f"{Path(name).name[:40]:40s} {m['auc_success']:6.3f} "
               f"{m['auc_success_collision_free']:6.3f} {m['mean_within_trial_auc']:8.3f} "
               f"{m['mean_within_trial_auc_collision_free']:6.3f}  "
               + " ".join(f"{100 * b[k]['success']:7.1f}%" for k in ks) + "  "
               + " ".join(f"{100 * c[k]['success']:7.1f}%" for k in ks)
               + f"  {100 * b['50']['collides']:7.1f}%  {100 * b['50']['holds_below']:7.1f}%")
+    if "by_centroid_distance" not in rep:
+        return
+    print("collision-free candidates that succeed, by the distance of the grasp from the object's "
+          "centroid (over sqrt(object pixels)):")
+    print("  " + ", ".join(f"{r['bin'][0]:.1f}-{r['bin'][1]:.1f}: {100 * r['success_rate']:.1f}% "
+                           f"of {r['collision_free']}" for r in rep["by_centroid_distance"]
+                           if r["success_rate"] is not None).replace("1000000000.0", "inf"))
+    print("  by |cos| of the jaw axis to the object's major axis: "
+          + ", ".join(f"{r['bin'][0]:.1f}-{min(r['bin'][1], 1.0):.1f}: "
+                      f"{100 * r['success_rate']:.1f}% of {r['collision_free']}"
+                      for r in rep["by_axis_alignment"] if r["success_rate"] is not None))
+    print(f"  within a trial, the centroid distance alone ranks them with AUC "
+          f"{rep['centroid_distance_within_trial_auc_collision_free']:.3f}")
+    print(f"best of the first {RERANK_K}: the score alone against the score reranked with the "
+          "image's cues (logistic regression fitted on the other half of the objects)")
+    for name, m in rep["models"].items():
+        r = m.get("rerank")
+        if r:
+            print(f"  {Path(name).name[:40]:40s} {100 * r['score_alone']:5.1f}% -> "
+                  f"{100 * r['reranked']:5.1f}% (+{r['gained']}/-{r['lost']} of {r['trials']} "
+                  "trials)")
 
 
 def draw(path: Path, rep: dict) -> None:
@@ -241,10 +361,10 @@ def draw(path: Path, rep: dict) -> None:
     for name, m in rep["models"].items():
         mids = [np.mean(r["bin"]) for r in m["by_predicted"] if r["success_rate"] is not None]
         rates = [r["success_rate"] for r in m["by_predicted"] if r["success_rate"] is not None]
-        axes[0].plot(mids, rates, "o-", label=Path(name).name[-32:])
+        axes[0].plot(mids, rates, "o-", label=Path(name).name[:34])
         ks = [int(k) for k in m["best_of"]]
         axes[1].plot(ks, [m["best_of"][str(k)]["success"] for k in ks], "o-",
-                     label=Path(name).name[-32:])
+                     label=Path(name).name[:34])
     axes[0].plot([0, 1], [0, 1], "k:", lw=1)
     axes[0].set(xlabel="predicted probability (bin centre)", ylabel="candidates that succeed",
                 title="success against prediction, on the planner's candidates")
