@@ -12,13 +12,19 @@ mean, when several are given):
 
 - AUC of the score for success over all candidates, over the collision-free ones (does the
   network tell grasps that hold from grasps that slip?), and the mean AUC within a trial (what
-  ranking needs: one scene's candidates against each other);
+  ranking needs: one scene's candidates against each other), over all of a trial's candidates,
+  its collision-free ones, and its clear cases (collision-free at twice the threshold or more
+  against half of it or less);
 - the success of the best-scored candidate among the first K (K = 50 is `rank50`), with and
   without the free-space check, beside the best any scorer could do (a success among the first
   K: the oracle at K) and a random pick (the candidates' success rate);
 - why the best-scored pick failed (it collides, or holds at or below the threshold);
 - success against the predicted probability on candidates (the network's calibration where it
-  plans, not on its test rows).
+  plans, not on its test rows);
+- what the image alone says of a grasp's place on the object (`image_features`: distance from
+  the object's centroid, jaw axis against its major axis), the success of collision-free
+  candidates by it, and whether a second-stage ranker on the score and those cues, fitted on
+  half of the objects, picks better on the other half (`rerank`).
 
     python benchmarks/plan_candidates.py --model RUN[,RUN...] --meshes HELDOUT --trials 180 \\
         --out DIR [--candidates 250] [--samples 100] [--config eval.yaml]
@@ -275,10 +281,16 @@ def report(tables: list[dict], names: list[str], threshold: float) -> dict:
         within, n_within = _mean_within_auc(tables, scorer, success_of)
         within_free, _ = _mean_within_auc(tables, scorer, success_of,
                                           lambda t: t["collision_free"])
+        # the same, on clear cases only: collision-free grasps at least twice the threshold
+        # against those at half of it or less (none of the label's noise at the threshold)
+        clear_cases, _ = _mean_within_auc(
+            tables, scorer, success_of,
+            lambda t: t["collision_free"] & ((t["robust_quality"] > 2 * threshold)
+                                             | (t["robust_quality"] <= threshold / 2)))
         rates, edges = [], []
         for lo, hi in zip(BINS[:-1], BINS[1:]):
             inside = (score >= lo) & ((score < hi) | (hi == 1.0))
-            rates.append({"bin": [float(lo), float(hi)], "candidates": int(inside.sum()),
+            rates.append({"bin": [round(float(lo), 6), round(float(hi), 6)], "candidates": int(inside.sum()),
                           "success_rate": float(success[inside].mean()) if inside.any() else None,
                           "collision_free_rate": float(free[inside].mean())
                           if inside.any() else None})
@@ -289,6 +301,7 @@ def report(tables: list[dict], names: list[str], threshold: float) -> dict:
             "auc_collision_free": roc_auc(free, score),
             "mean_within_trial_auc": within, "trials_with_both": n_within,
             "mean_within_trial_auc_collision_free": within_free,
+            "mean_within_trial_auc_clear_cases": clear_cases,
             "best_of": {str(k): _pick_outcomes(tables, scorer, success_of, k, False)
                         for k in TOP_K},
             "best_of_with_check": {str(k): _pick_outcomes(tables, scorer, success_of, k, True)
@@ -317,14 +330,15 @@ def print_report(rep: dict) -> None:
           + ", ".join(f"K={k} {100 * rep['oracle'][k]:.1f}%" for k in ks))
     print("random pick among the first K:        "
           + ", ".join(f"K={k} {100 * rep['random'][k]:.1f}%" for k in ks))
-    print(f"{'model':40s} {'AUC':>6} {'AUC cf':>6} {'in-trial':>8} {'in cf':>6}  "
+    print(f"{'model':40s} {'AUC':>6} {'AUC cf':>6} {'in-trial':>8} {'in cf':>6} {'clear':>6}  "
           + " ".join(f"{'best@' + k:>8}" for k in ks) + "  "
           + " ".join(f"{'+chk@' + k:>8}" for k in ks) + "  collides  holds<=thr (@50)")
     for name, m in rep["models"].items():
         b, c = m["best_of"], m["best_of_with_check"]
         print(f"{Path(name).name[:40]:40s} {m['auc_success']:6.3f} "
               f"{m['auc_success_collision_free']:6.3f} {m['mean_within_trial_auc']:8.3f} "
-              f"{m['mean_within_trial_auc_collision_free']:6.3f}  "
+              f"{m['mean_within_trial_auc_collision_free']:6.3f} "
+              f"{m['mean_within_trial_auc_clear_cases']:6.3f}  "
               + " ".join(f"{100 * b[k]['success']:7.1f}%" for k in ks) + "  "
               + " ".join(f"{100 * c[k]['success']:7.1f}%" for k in ks)
               + f"  {100 * b['50']['collides']:7.1f}%  {100 * b['50']['holds_below']:7.1f}%")
