@@ -271,6 +271,12 @@ def report(tables: list[dict], names: list[str], threshold: float) -> dict:
            if len(success) else None,
            "check_clear_rate": float(pooled["clear"].mean()) if len(success) else None,
            "oracle": {}, "random": {}, "models": {}}
+    quality = pooled["robust_quality"][pooled["collision_free"]]
+    edges = (-np.inf, threshold / 2, threshold, 2 * threshold, np.inf)
+    out["collision_free_quality_shares"] = [  # the first bin holds the zeros (no contact)
+        {"above": float(max(lo, 0.0)), "at_most": float(min(hi, 1e9)),
+         "share": float(((quality > lo) & (quality <= hi)).mean()) if len(quality) else None}
+        for lo, hi in zip(edges[:-1], edges[1:])]
     for k in TOP_K:
         out["oracle"][str(k)] = float(np.mean([success_of(t)[:k].any() for t in tables]))
         out["random"][str(k)] = float(np.mean([success_of(t)[:k].mean() for t in tables
@@ -290,7 +296,8 @@ def report(tables: list[dict], names: list[str], threshold: float) -> dict:
         rates, edges = [], []
         for lo, hi in zip(BINS[:-1], BINS[1:]):
             inside = (score >= lo) & ((score < hi) | (hi == 1.0))
-            rates.append({"bin": [round(float(lo), 6), round(float(hi), 6)], "candidates": int(inside.sum()),
+            rates.append({"bin": [round(float(lo), 6), round(float(hi), 6)],
+                          "candidates": int(inside.sum()),
                           "success_rate": float(success[inside].mean()) if inside.any() else None,
                           "collision_free_rate": float(free[inside].mean())
                           if inside.any() else None})
@@ -325,6 +332,10 @@ def print_report(rep: dict) -> None:
           f"({rep['candidates_per_trial']:.0f} a trial): {100 * rep['candidate_success_rate']:.1f}%"
           f" succeed, {100 * rep['candidate_collision_free_rate']:.1f}% collision-free, "
           f"{100 * rep['check_clear_rate']:.1f}% pass the free-space check")
+    print("robust quality of the collision-free ones: " + ", ".join(
+        f"{r['above']:g}-{r['at_most']:g}: {100 * r['share']:.1f}%"
+        for r in rep["collision_free_quality_shares"] if r["share"] is not None
+    ).replace("1e+09", "inf"))
     ks = [str(k) for k in TOP_K]
     print("oracle (a success among the first K): "
           + ", ".join(f"K={k} {100 * rep['oracle'][k]:.1f}%" for k in ks))
