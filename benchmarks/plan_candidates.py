@@ -47,16 +47,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from datagen.atomic import atomic_write  # noqa: E402
+from datagen.config import ConfigError  # noqa: E402
+from datagen.shards import DatasetError  # noqa: E402
 from plan.config import load_eval_config  # noqa: E402
-from plan.evaluate import (_policy_key, grasp_outcomes, load_heldout,  # noqa: E402
+from plan.evaluate import (EvalError, _policy_key, grasp_outcomes, load_heldout,  # noqa: E402
                            object_mask, trial_scene)
 from plan.grasps import SurfaceCheck, sample_image_grasps, surface_depth  # noqa: E402
 from train.metrics import roc_auc  # noqa: E402
 
 TOP_K = (10, 50, 250)
 BINS = np.linspace(0.0, 1.0, 11)
-
-
 FEATURES = ("centroid_distance", "axis_alignment")
 
 
@@ -85,8 +85,9 @@ def candidate_table(trial: int, objects, models, config, num_candidates: int,
     scene = trial_scene(trial, objects, first, config.seed)
     obj = objects[scene.object_index]
     plan_rng = np.random.default_rng([config.seed, trial, 1, _policy_key("rank50")])
+    segmask = object_mask(scene) if config.segmask else None  # as plan eval passes it
     candidates, _ = sample_image_grasps(scene.depth, scene.intr, num_candidates,
-                                        config.plan.sampler, first.max_width, plan_rng, None)
+                                        config.plan.sampler, first.max_width, plan_rng, segmask)
     n = len(candidates)
     scores = np.zeros((len(models), n), np.float32)
     clear = np.zeros(n, bool)
@@ -123,16 +124,16 @@ def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidat
         # images_per_pose plays no part)
         if replace(model.build.render, images_per_pose=1) != replace(models[0].build.render,
                                                                       images_per_pose=1):
-            raise SystemExit(f"--model {model.run}: rendered with other camera settings than "
-                             f"{models[0].run}; give models of datasets built alike.")
+            raise EvalError(f"--model {model.run}: rendered with other camera settings than "
+                            f"{models[0].run}; give models of datasets built alike.")
     settings = {"models": [str(m.run) for m in models], "meshes": str(meshes),
                 "candidates": num_candidates, "samples": num_samples,
                 "config": config.to_dict(), "objects": [o.name for o in objects]}
     out.mkdir(parents=True, exist_ok=True)
     settings_path = out / "settings.json"
     if settings_path.is_file() and json.loads(settings_path.read_text()) != settings:
-        raise SystemExit(f"--out {out} holds candidates of other settings (models, meshes, "
-                         "candidates, samples or config); use a new --out or the same arguments.")
+        raise EvalError(f"--out {out} holds candidates of other settings (models, meshes, "
+                        "candidates, samples or config); use a new --out or the same arguments.")
     settings_path.write_text(json.dumps(settings, indent=2))
     folder = out / "trials"
     folder.mkdir(exist_ok=True)
@@ -424,15 +425,19 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.trials < 1 or args.candidates < 1:
         parser.error("--trials and --candidates take a whole number of at least 1.")
-    config = load_eval_config(args.config)
-    samples = args.samples or config.quality_samples
-    models = [load_planning_model(run, args.device) for run in args.model.split(",") if run]
-    thresholds = {m.label_threshold for m in models}
-    if len(thresholds) > 1:
-        parser.error(f"--model: the runs' datasets have other label thresholds {thresholds}; "
-                     "give models trained at one threshold.")
-    out = Path(args.out)
-    tables = run_tables(models, args.meshes, args.trials, out, config, args.candidates, samples)
+    try:
+        config = load_eval_config(args.config)
+        models = [load_planning_model(run, args.device) for run in args.model.split(",") if run]
+        thresholds = {m.label_threshold for m in models}
+        if len(thresholds) > 1:
+            parser.error(f"--model: the runs' datasets have other label thresholds {thresholds};"
+                         " give models trained at one threshold.")
+        out = Path(args.out)
+        tables = run_tables(models, args.meshes, args.trials, out, config, args.candidates,
+                            args.samples or config.quality_samples)
+    except (ConfigError, DatasetError, EvalError, FileNotFoundError) as exc:
+        print(f"plan_candidates: {exc}", file=sys.stderr)
+        return 2
     rep = report(tables, [str(m.run) for m in models], models[0].label_threshold)
     (out / "report.json").write_text(json.dumps(rep, indent=2))
     draw(out / "candidates.png", rep)

@@ -360,6 +360,12 @@ def test_candidate_tables_hold_rank50s_candidates_and_pick(run, meshes, tmp_path
     assert candidates.main(args) == 0
     assert {p.name: p.stat().st_mtime_ns for p in (out / "trials").iterdir()} == before
     assert json.loads((out / "report.json").read_text()) == rep
+    capsys.readouterr()
+    # other settings on the same --out, and a folder without meshes: one sentence, exit 2
+    assert candidates.main([*args[:-1], "20"]) == 2
+    assert candidates.main([*args[:2], "--meshes", str(tmp_path / "none"), *args[4:]]) == 2
+    errors = capsys.readouterr().err.strip().splitlines()
+    assert len(errors) == 2 and "--out" in errors[0] and "--meshes" in errors[1]
 
 
 def test_candidate_report_on_known_tables():
