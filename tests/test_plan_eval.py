@@ -430,4 +430,5 @@ def test_free_space_flag_sets_and_overrides_the_configs_key(run, scene, meshes, 
                           "--quality-samples", "5", flag]) == 0
         settings = json.loads((out / "settings.json").read_text())
         assert settings["config"]["plan"]["free_space"] is expected
+        assert settings["config"]["plan"]["rank_samples"] == 10  # the config's other keys stay
     capsys.readouterr()
