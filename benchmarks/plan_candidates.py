@@ -58,6 +58,19 @@ from train.metrics import roc_auc  # noqa: E402
 TOP_K = (10, 50, 250)
 BINS = np.linspace(0.0, 1.0, 11)
 FEATURES = ("centroid_distance", "axis_alignment")
+FREE, TABLE, OBJECT = 0, 1, 2  # what a candidate's gripper meets first (`collides_with`)
+
+
+def collides_with(scene, obj, grasps) -> np.ndarray:
+    """(n,) FREE, TABLE or OBJECT: what each image grasp's gripper meets, executed as `plan
+    eval` executes it (datagen's CollisionChecker.executed_collisions; the table is tested
+    first)."""
+    from plan.grasps import lift_grasps
+
+    T = obj.transforms[scene.pose_index]
+    centers, _, rotations = lift_grasps(grasps, scene.intr, scene.camera_pose, T)
+    clears_table, hits_object = obj.checker.executed_collisions(centers, rotations, T)
+    return np.where(~clears_table, TABLE, np.where(hits_object, OBJECT, FREE)).astype(np.int8)
 
 
 def image_features(scene, centers: np.ndarray, angles: np.ndarray) -> dict[str, np.ndarray]:
@@ -109,6 +122,7 @@ def candidate_table(trial: int, objects, models, config, num_candidates: int,
             "contacts_found": np.asarray(found, bool), "depth_offset": offset,
             "centers": candidates.centers, "angles": candidates.angles,
             "depths": candidates.depths,
+            "collides_with": collides_with(scene, obj, candidates),
             **image_features(scene, candidates.centers, candidates.angles)}
 
 
@@ -146,9 +160,13 @@ def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidat
                 np.savez(handle, **table)
         with np.load(path) as data:
             table = {k: data[k] for k in data.files}
-        if any(name not in table for name in FEATURES):  # a table from before the features
+        if any(name not in table for name in (*FEATURES, "collides_with")):  # an older table
+            from plan.grasps import ImageGrasps
+
             scene = trial_scene(trial, objects, models[0], config.seed)
-            table.update(image_features(scene, table["centers"], table["angles"]))
+            grasps = ImageGrasps.make(table["centers"], table["angles"], table["depths"])
+            table.update(image_features(scene, table["centers"], table["angles"]),
+                         collides_with=collides_with(scene, objects[scene.object_index], grasps))
             with atomic_write(path) as tmp, open(tmp, "wb") as handle:
                 np.savez(handle, **table)
         tables.append(table)
@@ -158,7 +176,8 @@ def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidat
 def _pick_outcomes(tables, scorer, success_of, k: int, check: bool) -> dict:
     """The best-scored of each trial's first k candidates (behind the free-space check when
     `check`: a grasp it refuses scores 0, as plan_grasp's FreeSpaceScore does)."""
-    picks = {"success": 0, "collides": 0, "holds_below": 0, "planned": 0, "quality": []}
+    picks = {"success": 0, "collides": 0, "holds_below": 0, "planned": 0, "quality": [],
+             "collides_table": 0, "collides_object": 0}
     for t in tables:
         score = scorer(t)[:k]
         if len(score) == 0:
@@ -172,6 +191,10 @@ def _pick_outcomes(tables, scorer, success_of, k: int, check: bool) -> dict:
             picks["success"] += 1
         elif not t["collision_free"][best]:
             picks["collides"] += 1
+            if "collides_with" in t:
+                part = int(t["collides_with"][best])
+                picks["collides_table"] += part == TABLE
+                picks["collides_object"] += part == OBJECT
         else:
             picks["holds_below"] += 1
     n = len(tables)
@@ -354,6 +377,13 @@ def print_report(rep: dict) -> None:
               + " ".join(f"{100 * b[k]['success']:7.1f}%" for k in ks) + "  "
               + " ".join(f"{100 * c[k]['success']:7.1f}%" for k in ks)
               + f"  {100 * b['50']['collides']:7.1f}%  {100 * b['50']['holds_below']:7.1f}%")
+    print("picks of the first 50 that collide, with the table / with the object (and with the "
+          "free-space check):")
+    for name, m in rep["models"].items():
+        b, c = m["best_of"]["50"], m["best_of_with_check"]["50"]
+        print(f"  {Path(name).name[:40]:40s} {100 * b['collides_table']:5.1f}% / "
+              f"{100 * b['collides_object']:5.1f}%   ({100 * c['collides_table']:5.1f}% / "
+              f"{100 * c['collides_object']:5.1f}%)")
     if "by_centroid_distance" not in rep:
         return
     print("collision-free candidates that succeed, by the distance of the grasp from the object's "

@@ -238,16 +238,23 @@ class CollisionChecker:
         (4, 4) object-to-table transform, the object lifted by table_clearance as in
         `check_pose`. Returns collision_free (n,) bool: clears the table and the object.
         """
+        clears_table, hits_object = self.executed_collisions(centers, rotations, T_obj_table)
+        return clears_table & ~hits_object
+
+    def executed_collisions(self, centers: np.ndarray, rotations: np.ndarray,
+                            T_obj_table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """What `check_executed` meets, part by part: clears_table (n,) bool, and hits_object
+        (n,) bool, tested only for the grasps that clear the table (False for the others)."""
         centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
         rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
         R = np.asarray(T_obj_table, dtype=np.float64)[:3, :3]
         t = np.asarray(T_obj_table, dtype=np.float64)[:3, 3] + [0.0, 0.0, self.config.table_clearance]
         rot_table = np.einsum("ij,njk->nik", R, rotations)[:, None]  # (n, 1, 3, 3)
         clears_table = self._clears_table(rot_table, centers @ R.T + t)[:, 0]
-        free = np.zeros(len(centers), dtype=bool)
+        hits_object = np.zeros(len(centers), dtype=bool)
         for i in np.flatnonzero(clears_table):
-            free[i] = not self._hits_object(rotations[i], centers[i])
-        return free
+            hits_object[i] = self._hits_object(rotations[i], centers[i])
+        return clears_table, hits_object
 
 
 def _bvh(fcl, mesh):

@@ -94,6 +94,14 @@ def test_executed_collision_check_known_answers():
     centers = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -0.02], [0.0, 0.0, 0.0]])
     free = checker.check_executed(centers, np.stack([down, down, side]), T_pose)
     assert free.tolist() == [True, False, False]
+    # part by part: the lowered grasp meets the table; one 15 mm off the middle clears the
+    # table and puts a finger through the cube (the 50 mm opening is then 10 mm inside it); the
+    # object is not tested where the table already stops a grasp
+    clears_table, hits_object = checker.executed_collisions(
+        np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -0.02], [0.015, 0.0, 0.0]]),
+        np.stack([down, down, down]), T_pose)
+    assert clears_table.tolist() == [True, False, True]
+    assert hits_object.tolist() == [False, False, True]
     grasps = Grasps(centers=centers[:2], axes=np.array([[1.0, 0, 0]] * 2), widths=np.zeros(2),
                     contacts=np.zeros((2, 2, 3)), normals_in=np.zeros((2, 2, 3)))
     aligned, per_pose = checker.check_pose(grasps, T_pose)

@@ -353,6 +353,9 @@ def test_candidate_tables_hold_rank50s_candidates_and_pick(run, meshes, tmp_path
             assert t["angles"][best] == pytest.approx(r["angle"])
             assert t["depths"][best] == pytest.approx(r["depth"])
             assert t["scores"][0][best] == pytest.approx(r["predicted"], rel=1e-5)
+            # what a candidate meets, part by part, says the same as the collision check
+            np.testing.assert_array_equal(t["collides_with"] == candidates.FREE,
+                                          t["collision_free"])
     rep = json.loads((out / "report.json").read_text())
     for k, oracle in rep["oracle"].items():  # no scorer beats a success among the first K
         assert rep["models"][str(run)]["best_of"][k]["success"] <= oracle
