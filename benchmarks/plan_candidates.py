@@ -61,16 +61,17 @@ FEATURES = ("centroid_distance", "axis_alignment")
 FREE, TABLE, OBJECT = 0, 1, 2  # what a candidate's gripper meets first (`collides_with`)
 
 
-def collides_with(scene, obj, grasps) -> np.ndarray:
+def collides_with(scene, obj, grasps, collision_free: np.ndarray) -> np.ndarray:
     """(n,) FREE, TABLE or OBJECT: what each image grasp's gripper meets, executed as `plan
-    eval` executes it (datagen's CollisionChecker.executed_collisions; the table is tested
-    first)."""
+    eval` executes it. Given the full check's verdict (`grasp_outcomes`), only the table's
+    cheap half is run again (CollisionChecker.executed_clears_table): a grasp that clears the
+    table and is not collision-free meets the object."""
     from plan.grasps import lift_grasps
 
     T = obj.transforms[scene.pose_index]
     centers, _, rotations = lift_grasps(grasps, scene.intr, scene.camera_pose, T)
-    clears_table, hits_object = obj.checker.executed_collisions(centers, rotations, T)
-    return np.where(~clears_table, TABLE, np.where(hits_object, OBJECT, FREE)).astype(np.int8)
+    clears_table = obj.checker.executed_clears_table(centers, rotations, T)
+    return np.where(~clears_table, TABLE, np.where(collision_free, FREE, OBJECT)).astype(np.int8)
 
 
 def image_features(scene, centers: np.ndarray, angles: np.ndarray) -> dict[str, np.ndarray]:
@@ -122,7 +123,7 @@ def candidate_table(trial: int, objects, models, config, num_candidates: int,
             "contacts_found": np.asarray(found, bool), "depth_offset": offset,
             "centers": candidates.centers, "angles": candidates.angles,
             "depths": candidates.depths,
-            "collides_with": collides_with(scene, obj, candidates),
+            "collides_with": collides_with(scene, obj, candidates, np.asarray(free, bool)),
             **image_features(scene, candidates.centers, candidates.angles)}
 
 
@@ -166,7 +167,8 @@ def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidat
             scene = trial_scene(trial, objects, models[0], config.seed)
             grasps = ImageGrasps.make(table["centers"], table["angles"], table["depths"])
             table.update(image_features(scene, table["centers"], table["angles"]),
-                         collides_with=collides_with(scene, objects[scene.object_index], grasps))
+                         collides_with=collides_with(scene, objects[scene.object_index], grasps,
+                                                     table["collision_free"]))
             with atomic_write(path) as tmp, open(tmp, "wb") as handle:
                 np.savez(handle, **table)
         tables.append(table)
@@ -317,7 +319,7 @@ def report(tables: list[dict], names: list[str], threshold: float) -> dict:
             tables, scorer, success_of,
             lambda t: t["collision_free"] & ((t["robust_quality"] > 2 * threshold)
                                              | (t["robust_quality"] <= threshold / 2)))
-        rates, edges = [], []
+        rates = []
         for lo, hi in zip(BINS[:-1], BINS[1:]):
             inside = (score >= lo) & ((score < hi) | (hi == 1.0))
             rates.append({"bin": [round(float(lo), 6), round(float(hi), 6)],
@@ -325,7 +327,6 @@ def report(tables: list[dict], names: list[str], threshold: float) -> dict:
                           "success_rate": float(success[inside].mean()) if inside.any() else None,
                           "collision_free_rate": float(free[inside].mean())
                           if inside.any() else None})
-            edges.append(lo)
         out["models"][name] = {
             "auc_success": roc_auc(success, score),
             "auc_success_collision_free": roc_auc(success[free], score[free]),

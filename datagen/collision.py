@@ -243,18 +243,27 @@ class CollisionChecker:
 
     def executed_collisions(self, centers: np.ndarray, rotations: np.ndarray,
                             T_obj_table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """What `check_executed` meets, part by part: clears_table (n,) bool, and hits_object
-        (n,) bool, tested only for the grasps that clear the table (False for the others)."""
+        """What `check_executed` meets, part by part: clears_table (n,) bool
+        (`executed_clears_table`), and hits_object (n,) bool, tested only for the grasps that
+        clear the table (False for the others)."""
+        centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
+        rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+        clears_table = self.executed_clears_table(centers, rotations, T_obj_table)
+        hits_object = np.zeros(len(centers), dtype=bool)
+        for i in np.flatnonzero(clears_table):
+            hits_object[i] = self._hits_object(rotations[i], centers[i])
+        return clears_table, hits_object
+
+    def executed_clears_table(self, centers: np.ndarray, rotations: np.ndarray,
+                              T_obj_table: np.ndarray) -> np.ndarray:
+        """(n,) bool: the gripper of each executed grasp (as `check_executed`) stays above the
+        table over its whole approach; the cheap, vectorised half of the check."""
         centers = np.asarray(centers, dtype=np.float64).reshape(-1, 3)
         rotations = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
         R = np.asarray(T_obj_table, dtype=np.float64)[:3, :3]
         t = np.asarray(T_obj_table, dtype=np.float64)[:3, 3] + [0.0, 0.0, self.config.table_clearance]
         rot_table = np.einsum("ij,njk->nik", R, rotations)[:, None]  # (n, 1, 3, 3)
-        clears_table = self._clears_table(rot_table, centers @ R.T + t)[:, 0]
-        hits_object = np.zeros(len(centers), dtype=bool)
-        for i in np.flatnonzero(clears_table):
-            hits_object[i] = self._hits_object(rotations[i], centers[i])
-        return clears_table, hits_object
+        return self._clears_table(rot_table, centers @ R.T + t)[:, 0]
 
 
 def _bvh(fcl, mesh):

@@ -336,7 +336,13 @@ def _candidates_module():
 def test_candidate_tables_hold_rank50s_candidates_and_pick(run, meshes, tmp_path, capsys):
     """benchmarks/plan_candidates.py draws rank50's candidates: the best-scored of its first 50
     is the grasp `plan eval --policy rank50` planned, trial by trial; a rerun recomputes nothing."""
+    from plan.evaluate import trial_scene
+    from plan.grasps import lift_grasps
+    from plan.model import load_planning_model
+
     candidates = _candidates_module()
+    model = load_planning_model(run, "cpu")
+    objects, _ = load_heldout(meshes, model)
     evaluated = tmp_path / "eval"
     assert plan_main(["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "4",
                       "--policy", "rank50", "--out", str(evaluated), "--quality-samples", "10"]) == 0
@@ -353,7 +359,16 @@ def test_candidate_tables_hold_rank50s_candidates_and_pick(run, meshes, tmp_path
             assert t["angles"][best] == pytest.approx(r["angle"])
             assert t["depths"][best] == pytest.approx(r["depth"])
             assert t["scores"][0][best] == pytest.approx(r["predicted"], rel=1e-5)
-            # what a candidate meets, part by part, says the same as the collision check
+            # what a candidate meets, part by part, is what the checker finds part by part
+            scene = trial_scene(r["trial"], objects, model, 0)
+            obj = objects[scene.object_index]
+            grasps = ImageGrasps.make(t["centers"], t["angles"], t["depths"])
+            lifted, _, rotations = lift_grasps(grasps, scene.intr, scene.camera_pose,
+                                               obj.transforms[scene.pose_index])
+            clears_table, hits_object = obj.checker.executed_collisions(
+                lifted, rotations, obj.transforms[scene.pose_index])
+            np.testing.assert_array_equal(t["collides_with"] == candidates.TABLE, ~clears_table)
+            np.testing.assert_array_equal(t["collides_with"] == candidates.OBJECT, hits_object)
             np.testing.assert_array_equal(t["collides_with"] == candidates.FREE,
                                           t["collision_free"])
     rep = json.loads((out / "report.json").read_text())
