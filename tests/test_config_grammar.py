@@ -40,7 +40,7 @@ TRAIN_BAD = {
     "checkpoint_every": 0, "log_every": 0, "gp_grid": 0,
     "epochs": -1, "steps": -1, "workers": -1, "eval_every": -1, "max_train_ids": -1,
     "lr": -0.001, "lr_decay": 0.0, "weight_decay": -1e-5, "momentum": 1.0, "gamma_shape": 0.0,
-    "gp_prob": 1.5, "gp_sigma": -0.001,
+    "gp_prob": 1.5, "gp_sigma": -0.001, "rank_weight": -0.5, "group_rows": 0,
 }
 # One per checked key of a plan config (`plan grasp`), and of the keys `plan eval` adds.
 PLAN_BAD = {

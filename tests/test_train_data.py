@@ -8,7 +8,7 @@ import torch
 
 from datagen.shards import DatasetError
 from train.data import open_dataset, soft_labels
-from train.loader import BlockShuffleStream, _round_robin_resume, make_loader
+from train.loader import BlockShuffleStream, _round_robin_resume, grouped_permutation, make_loader
 from train.normalisation import compute_normalisation
 from train.split import make_split, split_rows, split_sides
 from train_fixtures import make_rows, write_dexnet, write_shards
@@ -300,3 +300,46 @@ def test_the_dexnet_reader_reads_robust_quality(rows, tmp_path):
     got = ds.read(1, 0, 50, ("robust_quality", "label"))
     np.testing.assert_allclose(got["robust_quality"], rows["robust_quality"][50:100])
     np.testing.assert_array_equal(got["label"], rows["robust_quality"][50:100] > 0.002)
+
+
+def test_a_grouped_permutation_deals_runs_of_one_image():
+    rng = np.random.default_rng(0)
+    images = np.repeat([10, 11, 12, 13, 14], [9, 3, 5, 1, 6])[rng.permutation(24)]
+    perm = grouped_permutation(images, 4, np.random.default_rng(1))
+    np.testing.assert_array_equal(np.sort(perm), np.arange(24))  # every position once
+    dealt = images[perm]
+    runs = np.split(dealt, np.flatnonzero(dealt[1:] != dealt[:-1]) + 1)
+    # an image of n rows comes as ceil(n / 4) runs, 3 + 1 + 2 + 1 + 2 = 9 in all; two runs of
+    # one image that happen to be dealt side by side read as one here
+    assert 5 <= len(runs) <= 9
+    whole = grouped_permutation(images, 24, np.random.default_rng(1))  # runs hold whole images
+    assert len(np.split(images[whole], np.flatnonzero(np.diff(images[whole])) + 1)) == 5
+
+
+def _rows_sharing_an_image(stream, image_ids, workers=0):
+    """Rows of each batch whose image another row of the batch shares, summed over an epoch."""
+    shared = 0
+    for _, z, *_ in make_loader(stream, workers):
+        images = image_ids[z.numpy().astype(int)]  # grasp_depth is the row number
+        shared += len(images) - len(np.unique(images))
+    return shared
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_a_grouped_stream_yields_each_rows_image_and_resumes(rows, numbered, workers):
+    settings = dict(shuffle=True, seed=2, block_rows=5, window_batches=3)
+    stream = BlockShuffleStream(numbered, np.arange(120), 8, **settings, group_rows=4)
+    batches = list(make_loader(stream, workers))
+    assert len(batches) == len(stream) == 15
+    for depth, z, label, image in batches:
+        row = z.numpy().astype(int)  # the numbered dataset's grasp_depth is the row number
+        np.testing.assert_array_equal(image.numpy(), rows["image_id"][row])
+        np.testing.assert_array_equal(label.numpy(), rows["label"][row])
+    # 4 rows an image, dealt together: half again as many rows meet one of their image in a batch
+    plain = BlockShuffleStream(numbered, np.arange(120), 8, **settings)
+    assert _rows_sharing_an_image(stream, rows["image_id"], workers) >= \
+        1.5 * _rows_sharing_an_image(plain, rows["image_id"], workers)
+    stream.set_epoch(0, skip_batches=6)
+    rest = list(make_loader(stream, workers))
+    for a, b in zip(batches[6:], rest, strict=True):
+        assert all(torch.equal(x, y) for x, y in zip(a, b))

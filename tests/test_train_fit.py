@@ -10,7 +10,7 @@ import torch
 
 from train.cli import main
 from train.data import open_dataset
-from train.fit import validation_metrics
+from train.fit import pairwise_rank_loss, validation_metrics
 from train.loader import BlockShuffleStream
 from train.normalisation import compute_normalisation
 from train_fixtures import make_rows, write_shards, one_torch_thread
@@ -263,3 +263,43 @@ def test_soft_targets_train_resume_exactly_and_are_scored_on_the_label(data, tmp
     (tmp_path / "bad.yaml").write_text("target: quality\n")
     message = _error(capsys, [*hard, "--config", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "bad")])
     assert "target" in message and "soft" in message
+
+
+def test_the_rank_loss_compares_positives_with_negatives_of_their_own_image():
+    # log-odds 1, 0, 2, -1, 3: rows 0-1 one image, 2-3 another, row 4 alone
+    logits = torch.tensor([[0.0, 1.0], [0.0, 0.0], [1.0, 3.0], [0.0, -1.0], [0.0, 3.0]],
+                          requires_grad=True)
+    label = torch.tensor([1, 0, 0, 1, 1])
+    groups = torch.tensor([7, 7, 9, 9, 4])
+    loss = pairwise_rank_loss(logits, label, groups)
+    # pairs (0 over 1): gap 1; (3 over 2): gap -1 - 2 = -3; row 4 has no negative of its image
+    expected = (torch.nn.functional.softplus(torch.tensor(-1.0))
+                + torch.nn.functional.softplus(torch.tensor(3.0))) / 2
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-6)
+    loss.backward()
+    assert logits.grad[3, 1] < 0 < logits.grad[2, 1]  # descent lifts the positive over the negative
+    assert torch.all(logits.grad[4] == 0)
+    # no pair in the batch: 0, and a zero gradient
+    lonely = torch.zeros(3, 2, requires_grad=True)
+    none = pairwise_rank_loss(lonely, torch.tensor([1, 0, 1]), torch.tensor([1, 2, 3]))
+    none.backward()
+    assert none.item() == 0.0 and torch.all(lonely.grad == 0)
+
+
+def test_a_rank_weight_adds_the_rank_loss_and_resumes_exactly(data, tmp_path, capsys):
+    args = ["fit", "--data", str(data), "--split", "pose", *BASE, "--seed", "3",
+            *_log_every(tmp_path, 1)]
+    assert main([*args, "--rank-weight", "1", "--out", str(tmp_path / "whole"), "--steps", "6"]) == 0
+    assert main([*args, "--rank-weight", "1", "--out", str(tmp_path / "cut"), "--steps", "2"]) == 0
+    assert main(["fit", "--out", str(tmp_path / "cut"), "--resume", "--steps", "6"]) == 0
+    whole = _log(tmp_path / "whole")
+    assert [r["loss"] for r in _log(tmp_path / "cut")] == [r["loss"] for r in whole]
+    config = json.loads((tmp_path / "whole" / "config.json").read_text())
+    assert config["rank_weight"] == 1.0 and config["group_rows"] == 8
+    # the same grouped batches and weights with a vanishing weight: step 1's loss is the
+    # cross-entropy alone, and softplus is positive, so the weighted run's is larger
+    assert main([*args, "--rank-weight", "1e-12", "--out", str(tmp_path / "tiny"), "--steps", "1"]) == 0
+    tiny = _log(tmp_path / "tiny")[0]
+    assert float(whole[0]["loss"]) > float(tiny["loss"]) and whole[0]["accuracy"] == tiny["accuracy"]
+    message = _error(capsys, [*args, "--rank-weight", "-1", "--out", str(tmp_path / "bad")])
+    assert "--rank-weight" in message

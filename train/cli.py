@@ -156,6 +156,9 @@ def _split_and_recipe_flags(fit: argparse.ArgumentParser) -> None:
     fit.add_argument("--target", choices=TARGETS,
                      help="label: the 0/1 label (default, Dex-Net) | soft: 1 - 2^(-q/threshold) "
                           "of the robust quality q, 0.5 at the threshold (docs/training.md)")
+    fit.add_argument("--rank-weight", dest="rank_weight", type=float,
+                     help="> 0: add this weight times a ranking loss between the candidates of "
+                          "one rendered image (default 0: off; docs/training.md)")
     fit.add_argument("--max-train-ids", dest="max_train_ids", type=int,
                      help="keep N of the training side's ids (objects, poses, ...), drawn with "
                           "the seed; validation and test unchanged (default 0: all)")
@@ -163,7 +166,7 @@ def _split_and_recipe_flags(fit: argparse.ArgumentParser) -> None:
 
 def _split_and_recipe_given(args: argparse.Namespace) -> dict:
     given = {k: getattr(args, k) for k in ("val_fraction", "test_fraction", "recipe",
-                                           "max_train_ids", "target")
+                                           "max_train_ids", "target", "rank_weight")
              if getattr(args, k) is not None}
     if {"val_fraction", "test_fraction"} & set(given) and not args.resume:
         given["train_fraction"] = 0.0  # the flags win over an older config file's train_fraction

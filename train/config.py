@@ -71,6 +71,12 @@ class TrainConfig:
     # | soft (1 - 2^(-q / threshold), train.data.soft_labels: 0.5 at the threshold, rising with
     # the margin above it); accuracy, validation and `train eval` score the 0/1 label either way
     target: str = "label"
+    # > 0: add this weight times a pairwise ranking loss between rows of one rendered image
+    # (softplus of the negative log-odds gap of every positive-negative pair; RankNet), which
+    # trains the order among one image's candidates that a planner uses; training batches are
+    # then dealt in runs of up to group_rows rows of one image (train.loader)
+    rank_weight: float = 0.0
+    group_rows: int = 8
     seed: int = 0  # split, weight init, data order and augmentation draws
     # machinery
     workers: int = 2  # loader processes (0: read in the training process)
@@ -115,7 +121,7 @@ def _names_augmentations(aug: str) -> bool:
 FLAGS = {key: "--" + key.replace("_", "-") for key in (
     "data", "out", "split", "val_fraction", "test_fraction", "recipe", "arch", "aug", "epochs",
     "steps", "seed", "batch_size", "lr", "optimizer", "workers", "device", "precision",
-    "compile", "max_train_ids", "target")}
+    "compile", "max_train_ids", "target", "rank_weight")}
 
 # Every range and enum of a train config, by key (datagen.config's grammar and rule makers).
 RULES: dict[str, Rule] = {
@@ -139,9 +145,10 @@ RULES: dict[str, Rule] = {
     "gamma_shape": above(0),
     "gp_prob": (lambda v: 0 <= v <= 1, "a number in [0, 1]"),
     "gp_sigma": at_least(0),
+    "rank_weight": at_least(0),
     **{key: integer_at_least(1) for key in ("batch_size", "lr_decay_steps", "block_rows",
                                              "window_batches", "checkpoint_every", "log_every",
-                                             "gp_grid")},
+                                             "gp_grid", "group_rows")},
     **{key: integer_at_least(0) for key in ("epochs", "steps", "workers", "eval_every",
                                              "max_train_ids")},
 }

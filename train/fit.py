@@ -155,7 +155,8 @@ def open_run(config: TrainConfig, resume: bool) -> Run:
     train_stream = BlockShuffleStream(dataset, train_rows, config.batch_size, shuffle=True,
                                       seed=config.seed, block_rows=config.block_rows,
                                       window_batches=config.window_batches, rank=rank, world=world,
-                                      soft=config.target == "soft")
+                                      soft=config.target == "soft",
+                                      group_rows=config.group_rows if config.rank_weight > 0 else 0)
     val_stream = BlockShuffleStream(dataset, val_rows, config.batch_size, shuffle=False,
                                     block_rows=config.block_rows, window_batches=config.window_batches)
     if len(train_stream) == 0:
@@ -204,7 +205,8 @@ def training_batches(run: Run) -> Iterator[tuple[int, tuple[torch.Tensor, ...]]]
 # one training step: augment raw metres, normalise, forward, backward, update
 def train_step(run: Run, batch: tuple[torch.Tensor, ...]) -> None:
     config = run.config
-    depth, z, label, *soft = (t.to(run.device, non_blocking=True) for t in batch)
+    depth, z, label, *extra = (t.to(run.device, non_blocking=True) for t in batch)
+    soft = extra[:1] if config.target == "soft" else []
     if run.augs:
         depth, z = augment(depth, z, run.augs, augmentation_rng(config.seed, run.rank, run.step),
                            config.gamma_shape, config.gp_prob, config.gp_grid, config.gp_sigma)
@@ -214,6 +216,8 @@ def train_step(run: Run, batch: tuple[torch.Tensor, ...]) -> None:
     # --target soft: cross-entropy against the probabilities (1 - s, s) instead of the class
     target = torch.stack([1.0 - soft[0], soft[0]], 1) if soft else label
     loss = F.cross_entropy(logits, target, weight=run.class_weight)
+    if config.rank_weight > 0:  # the last member is each row's image id
+        loss = loss + config.rank_weight * pairwise_rank_loss(logits, label, extra[-1])
     run.optimizer.zero_grad(set_to_none=True)
     loss.backward()
     run.optimizer.step()
@@ -225,6 +229,20 @@ def train_step(run: Run, batch: tuple[torch.Tensor, ...]) -> None:
     run.log_samples += len(label) * run.world
     run.tick = now
     run.bar.update(1)
+
+
+def pairwise_rank_loss(logits: torch.Tensor, label: torch.Tensor,
+                       groups: torch.Tensor) -> torch.Tensor:
+    """RankNet's loss between rows of one group: the mean over every (positive i, negative j)
+    pair with groups[i] == groups[j] of softplus(-(s_i - s_j)), s the log-odds logits[:, 1] -
+    logits[:, 0]; 0 (with a gradient of 0) where the batch holds no such pair.
+    logits : (B, 2); label : (B,) 0/1; groups : (B,) ids."""
+    score = logits[:, 1] - logits[:, 0]
+    pairs = (groups[:, None] == groups[None, :]) & (label[:, None] == 1) & (label[None, :] == 0)
+    if not bool(pairs.any()):
+        return score.sum() * 0.0
+    gap = score[:, None] - score[None, :]
+    return F.softplus(-gap[pairs]).mean()
 
 
 # a log.csv train row for the last log_every steps: their mean loss and accuracy over all ranks

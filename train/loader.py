@@ -20,8 +20,9 @@ from train.data import Dataset, soft_labels
 
 
 class BlockShuffleStream(IterableDataset):
-    """Batches (depth (B, S, S) float32 metres, z (B,) float32 metres, label (B,) int64) of `rows`,
-    and a fourth member, the soft target (B,) float32 of train.data.soft_labels, with `soft`.
+    """Batches (depth (B, S, S) float32 metres, z (B,) float32 metres, label (B,) int64) of `rows`;
+    then the soft target (B,) float32 of train.data.soft_labels, with `soft`; then each row's
+    image_id (B,) int64, with `group_rows`.
 
     rows : (n,) int global row numbers of `dataset` to draw from
     shuffle : permute blocks and rows each epoch (training) or keep file order (validation)
@@ -29,13 +30,19 @@ class BlockShuffleStream(IterableDataset):
     rank, world : this process's share under DDP; windows are dealt round-robin over
         world x workers streams, and every rank gets the same number of batches
     soft : also yield each row's soft target (its robust quality against the dataset's threshold)
+    group_rows : > 0 (with shuffle): a window's rows are dealt in runs of up to this many rows of
+        one rendered image (the runs in random order, the rows of an image shuffled before they
+        are cut), so that a batch holds several candidates of each of its images for a loss
+        between them (train.fit.pairwise_rank_loss); each row's image_id is yielded too
     """
 
     def __init__(self, dataset: Dataset, rows: np.ndarray, batch_size: int, *, shuffle: bool,
                  seed: int = 0, block_rows: int = 256, window_batches: int = 32,
-                 drop_last: bool | None = None, rank: int = 0, world: int = 1, soft: bool = False):
+                 drop_last: bool | None = None, rank: int = 0, world: int = 1, soft: bool = False,
+                 group_rows: int = 0):
         self.dataset = dataset
         self.soft = soft
+        self.group_rows = group_rows
         self.rows = np.sort(np.asarray(rows, dtype=np.int64))
         self.batch_size = batch_size
         self.shuffle = shuffle
@@ -110,18 +117,22 @@ class BlockShuffleStream(IterableDataset):
                 continue
             arrays = self._read(positions)
             if self.shuffle:
-                perm = np.random.default_rng([self.seed, self.epoch, index]).permutation(len(positions))
+                rng = np.random.default_rng([self.seed, self.epoch, index])
+                if self.group_rows:  # the last member is the image id
+                    perm = grouped_permutation(arrays[-1], self.group_rows, rng)
+                else:
+                    perm = rng.permutation(len(positions))
                 arrays = tuple(a[perm] for a in arrays)
             for b in range(skip, n_batches):
                 part = slice(b * self.batch_size, (b + 1) * self.batch_size)
-                depth, z, label, *soft = (a[part] for a in arrays)
+                depth, z, label, *extra = (a[part] for a in arrays)
                 yield (torch.from_numpy(depth), torch.from_numpy(z),
-                       torch.from_numpy(label.astype(np.int64)), *map(torch.from_numpy, soft))
+                       torch.from_numpy(label.astype(np.int64)), *map(torch.from_numpy, extra))
             skip = 0
 
     def _read(self, positions: np.ndarray):
-        """(depth, z, label[, soft target]) of the rows at `positions` (into self.rows), read
-        one contiguous slice per block."""
+        """(depth, z, label[, soft target][, image_id]) of the rows at `positions` (into
+        self.rows), in sorted order, read one contiguous slice per block."""
         fields = ("depth_ims", "grasp_depth", "label", *(("robust_quality",) if self.soft else ()))
         positions = np.sort(positions)
         file_of, local = self._file_of[positions], self._local[positions]
@@ -136,7 +147,25 @@ class BlockShuffleStream(IterableDataset):
         arrays = [np.concatenate([p[i] for p in parts]) for i in range(len(fields))]
         if self.soft:
             arrays[3] = soft_labels(arrays[3], self.dataset.label_threshold)
+        if self.group_rows:
+            arrays.append(self.dataset.ids["image_id"][self.rows[positions]])
         return tuple(arrays)
+
+
+def grouped_permutation(images: np.ndarray, group_rows: int,
+                        rng: np.random.Generator) -> np.ndarray:
+    """A permutation of range(len(images)) made of runs of up to `group_rows` positions that
+    share an image id: each image's positions in random order, cut into runs, the runs of all
+    images in random order. images : (n,) int ids."""
+    order = rng.permutation(len(images))
+    order = order[np.argsort(images[order], kind="stable")]  # by image, shuffled within each
+    sorted_images = images[order]
+    first = np.flatnonzero(np.r_[True, sorted_images[1:] != sorted_images[:-1]])
+    rank_in_image = np.arange(len(order)) - np.repeat(first, np.diff(np.r_[first, len(order)]))
+    run_start = np.flatnonzero(np.r_[True, (sorted_images[1:] != sorted_images[:-1])
+                                     | (rank_in_image[1:] % group_rows == 0)])
+    runs = np.split(order, run_start[1:])
+    return np.concatenate([runs[i] for i in rng.permutation(len(runs))])
 
 
 def _round_robin_resume(counts: np.ndarray, skip: int) -> tuple[np.ndarray, np.ndarray]:
