@@ -6,7 +6,7 @@ import pytest
 from train.evaluate import cross_fitted_calibration
 from train.metrics import (average_precision, ece_noise_floor, expected_calibration_error,
                            fit_temperature, margins, probabilities, reliability, roc_auc,
-                           summarise)
+                           summarise, within_group_auc)
 
 
 def test_auc_and_ap_by_hand():
@@ -99,3 +99,14 @@ def test_the_ece_noise_floor_is_the_ece_of_a_calibrated_predictor():
     simulated = np.mean([d["ece"] for d in draws])
     assert ece_noise_floor(draws[0]) == pytest.approx(simulated, rel=0.1)
     assert ece_noise_floor(draws[0]) == pytest.approx(0.03, abs=0.01)  # about 0.03 at 2,000 rows
+
+
+def test_the_within_image_auc_ranks_each_images_rows_alone():
+    # image 1 ranked perfectly, image 2 backwards, image 3 holds one class only: mean (1 + 0) / 2,
+    # though the pooled AUC over all rows is higher than either image's order alone says
+    labels = np.array([1, 0, 0, 1, 0, 1, 1])
+    scores = np.array([0.9, 0.8, 0.7, 0.1, 0.2, 0.5, 0.6])
+    images = np.array([1, 1, 1, 2, 2, 3, 3])
+    got = within_group_auc(labels, scores, images)
+    assert got == {"auc_within_image": 0.5, "images_ranked": 2}
+    assert np.isnan(within_group_auc(labels[:1], scores[:1], images[:1])["auc_within_image"])

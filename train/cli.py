@@ -102,6 +102,8 @@ def _eval(args: argparse.Namespace) -> int:
     print(f"  accuracy {report['accuracy']:.4f}  loss {report['loss']:.4f}  AUC {report['auc']:.4f}"
           f"  AP {report['ap']:.4f}  ECE {report['ece']:.4f}")
     print(f"  confusion: tp {report['tp']}  fp {report['fp']}  tn {report['tn']}  fn {report['fn']}")
+    print(f"  AUC within one image's rows {report['auc_within_image']:.4f} (mean over the "
+          f"{report['images_ranked']} images that hold both labels)")
     calibrated = report["calibrated"]
     print(f"  raw (T = 1): ECE {report['ece']:.4f}, loss {report['loss']:.4f}")
     print(f"  temperature {report['temperature']:.3f} fitted on {calibrated['fitted_on']}: "

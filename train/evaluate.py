@@ -26,7 +26,8 @@ from train.config import TrainConfig, read_run_config
 from train.data import Dataset, open_dataset
 from train.fit import predict
 from train.loader import BlockShuffleStream
-from train.metrics import fit_temperature, margins, probabilities, reliability, summarise
+from train.metrics import (fit_temperature, margins, probabilities, reliability, summarise,
+                           within_group_auc)
 from train.normalisation import load_normalisation
 from train.split import load_split, split_sides
 
@@ -132,16 +133,20 @@ def score_checkpoint(path: Path, config: TrainConfig, train_data: Dataset,
         labels, logits = checkpoint_logits(model, checkpoint, norm, other, np.arange(len(other)),
                                            config, device, workers)
         source, fitted_on = f"every row of {other.root}", f"the run's validation side of {where}"
+        images = other.ids["image_id"]
     elif side == "val":
         labels, logits, source = val_labels, val_logits, f"validation side of {where}"
         fitted_on = "these same rows (optimistic; see calibrated_held_out)"
+        images = train_data.ids["image_id"][np.sort(rows["val"])]
     else:
         labels, logits = checkpoint_logits(model, checkpoint, norm, train_data, rows["test"],
                                            config, device, workers)
         if relabel is not None:
             labels = relabel.labels[rows["test"]]
         source, fitted_on = f"test side of {where}", f"the validation side of {where}"
+        images = train_data.ids["image_id"][np.sort(rows["test"])]
     report = scored(labels, logits, temperature, fitted_on, held_out=other is None and side == "val")
+    report.update(within_group_auc(labels, margins(logits), images))
     report.update(data=source, checkpoint_step=checkpoint["step"])
     return report, (labels, logits, temperature)
 

@@ -134,6 +134,20 @@ def fit_temperature(labels: np.ndarray, logits: np.ndarray) -> float:
     return float(np.exp(minimize_scalar(nll, bounds=(-4.0, 4.0), method="bounded").x))
 
 
+def within_group_auc(labels: np.ndarray, scores: np.ndarray, groups: np.ndarray) -> dict:
+    """The ranking a planner needs: roc_auc among the rows of each group (one rendered image's
+    candidates) that holds both classes, averaged over those groups with equal weight.
+    Returns {"auc_within_image": mean (NaN if no group has both), "images_ranked": count}."""
+    labels, scores = _check(labels, scores)
+    groups = np.asarray(groups).reshape(-1)
+    order = np.argsort(groups, kind="stable")
+    cuts = np.flatnonzero(np.diff(groups[order])) + 1
+    aucs = [roc_auc(labels[part], scores[part]) for part in np.split(order, cuts)
+            if 0 < labels[part].sum() < len(part)]
+    return {"auc_within_image": float(np.mean(aucs)) if aucs else float("nan"),
+            "images_ranked": len(aucs)}
+
+
 def summarise(labels: np.ndarray, probs: np.ndarray, scores: np.ndarray | None = None) -> dict:
     """accuracy (threshold 0.5), loss, auc, ap, ece and the confusion counts. `scores` (N,), any
     increasing function of probs (the logit margin), ranks AUC and AP in their place."""
