@@ -84,7 +84,6 @@ def main():
     g = 0
     a = hand[g, 3]
     rot = np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])  # (i, j) -> (row, col)
-    grid = np.arange(96) - 47.5
     offset = hand[g, :2] - rot @ np.array([47.5, 47.5])
     warped = ndimage.affine_transform(depths[0], rot, offset=offset, output_shape=(96, 96),
                                       order=1, mode="nearest")

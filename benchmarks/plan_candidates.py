@@ -51,7 +51,7 @@ from datagen.config import ConfigError  # noqa: E402
 from datagen.shards import DatasetError  # noqa: E402
 from plan.config import load_eval_config  # noqa: E402
 from plan.evaluate import (EvalError, _policy_key, grasp_outcomes, load_heldout,  # noqa: E402
-                           object_mask, trial_scene)
+                           object_mask, refuse_training_meshes, trial_scene)
 from plan.grasps import SurfaceCheck, sample_image_grasps, surface_depth  # noqa: E402
 from train.metrics import roc_auc  # noqa: E402
 
@@ -134,7 +134,7 @@ def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidat
 
     objects, _ = load_heldout(meshes, models[0])
     for model in models[1:]:
-        load_heldout(meshes, model)  # refuses a mesh any of the models trained on
+        refuse_training_meshes(meshes, model)
         # the scenes are drawn with the first model's camera settings (one image a trial, so
         # images_per_pose plays no part)
         if replace(model.build.render, images_per_pose=1) != replace(models[0].build.render,

@@ -79,21 +79,28 @@ class HeldOutObject:
     checker: CollisionChecker
 
 
-def load_heldout(meshes: str | Path, model: PlanningModel) -> tuple[list[HeldOutObject], list]:
-    """The usable objects of a mesh folder, ingested with the training dataset's settings, and
-    [(name, reason)] for the skipped ones. Raises EvalError if any mesh is an object of the
-    model's training split."""
-    build = model.build
+def refuse_training_meshes(meshes: str | Path, model: PlanningModel) -> list[Path]:
+    """The mesh files of the folder `meshes`; EvalError if it has none or if any of them is an
+    object of the model's training split (by the object id its dataset's ingest gives it)."""
     paths = list_meshes(meshes)
     if not paths:
         raise EvalError(f"--meshes {meshes}: no mesh files (.obj .stl .ply .off .glb) in it.")
     seen = model.training_object_ids()
-    clash = [p.name for p in paths if object_id_for(p, build.ingest) in seen]
+    clash = [p.name for p in paths if object_id_for(p, model.build.ingest) in seen]
     if clash:
         raise EvalError(f"--meshes {meshes}: {', '.join(clash[:5])}{' ...' if len(clash) > 5 else ''}"
                         f" {'is an object' if len(clash) == 1 else 'are objects'} of the model's "
                         "training split; evaluate on meshes it never saw "
                         "(scripts/make_heldout_meshes.sh makes such a set).")
+    return paths
+
+
+def load_heldout(meshes: str | Path, model: PlanningModel) -> tuple[list[HeldOutObject], list]:
+    """The usable objects of a mesh folder, ingested with the training dataset's settings, and
+    [(name, reason)] for the skipped ones. Raises EvalError if any mesh is an object of the
+    model's training split."""
+    build = model.build
+    paths = refuse_training_meshes(meshes, model)
     objects, skipped = [], []
     for path in paths:
         try:
