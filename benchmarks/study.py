@@ -151,6 +151,7 @@ class Step:
     action: Callable[[], dict]
     needs: tuple[str, ...] = ()
     extra: bool = False  # claim 9's own compute, beyond the budget's hours
+    like: str = ""  # steps of one kind and `like` (network, data, trials) cost alike
 
 
 @dataclass
@@ -368,18 +369,19 @@ def study_steps(study: Study) -> list[Step]:
         estimate = n_steps / train_rate(study, run.arch, run.data.px) + eval_seconds(study, run)
         steps.append(Step(f"train-{run.name}", "train", estimate,
                           lambda r=run: train_step(study, r, freeze_run_steps(study, n_steps)),
-                          needs, extra=run not in budgeted))
+                          needs, extra=run not in budgeted, like=f"{run.arch}-{run.data.name}"))
         trained = (f"train-{run.name}",) + (() if b.steps else ("measure-plan",))
         if run in plans:
             policies = b.plan_policy + (",random,oracle" if plans[run] == 0 else "")
             steps.append(Step(f"plan-{run.name}", "plan", trials * heldout_count(study) * cost,
-                              lambda r=run, p=policies: plan_step(study, r, trials, p), trained))
+                              lambda r=run, p=policies: plan_step(study, r, trials, p), trained,
+                              like=f"{run.arch}-{run.data.px}-{policies}"))
         if run in planners:
             steps.append(Step(f"planner-{run.name}", "plan",
                               6 * b.planner_trials * heldout_count(study) * cost,  # cem: ~6x
                               lambda r=run: plan_step(study, r, b.planner_trials,
                                                       b.planner_policies, tag="planner"),
-                              trained, extra=True))
+                              trained, extra=True, like=f"planner-{run.arch}-{run.data.px}"))
     # Claim 9's runs and plans first (the planner's measure is wanted soonest), then the first
     # seed of every other run, then the second seed of each, and so on: a study stopped part
     # way has a first reading of every claim before it repeats any. The sort is stable and a
@@ -389,7 +391,23 @@ def study_steps(study: Study) -> list[Step]:
                                  seed_rank.get(step.name, 0)))
     steps.append(Step("report", "report", 30, lambda: report_step(study, cells, models),
                       tuple(s.name for s in steps)))
-    return steps
+    return estimated_from_ledger(study, steps)
+
+
+def estimated_from_ledger(study: Study, steps: list[Step]) -> list[Step]:
+    """`steps` with each step not done re-estimated by the done steps it is like (the same kind
+    and `like`): the median of their seconds, as this machine ran them. The sizing estimates
+    (measured rates of a short probe) stand where no such step is done yet."""
+    import statistics
+
+    spent: dict[tuple[str, str], list[float]] = {}
+    for step in steps:
+        if step.like and is_done(study, step.name):
+            seconds = json.loads(step_file(study, step.name).read_text())["seconds"]
+            spent.setdefault((step.kind, step.like), []).append(seconds)
+    return [replace(step, estimate_s=statistics.median(spent[(step.kind, step.like)]))
+            if (step.kind, step.like) in spent and not is_done(study, step.name) else step
+            for step in steps]
 
 
 def step_file(study: Study, name: str) -> Path:

@@ -143,3 +143,26 @@ def test_plans_and_refusals(tmp_path):
     more = subprocess.run([*STUDY[:-1], "1,5,8,9", "--work", str(tmp_path / "t"), "--status"],
                           capture_output=True, text=True, env=ENV, cwd=REPO)
     assert more.returncode == 0 and "1 of" in more.stdout  # claims may be added; done stays done
+
+
+def test_steps_left_are_estimated_by_the_done_steps_they_are_like(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
+    from types import SimpleNamespace
+
+    from study import Step, estimated_from_ledger, write_step
+
+    study = SimpleNamespace(work=tmp_path, ledger=None)
+    (tmp_path / "steps").mkdir()
+    nothing = dict(action=lambda: {})
+    steps = [Step("train-a-s0", "train", 100.0, like="gqcnn2-d", **nothing),
+             Step("train-a-s1", "train", 100.0, like="gqcnn2-d", **nothing),
+             Step("train-a-s2", "train", 100.0, like="gqcnn2-d", **nothing),
+             Step("train-b-s0", "train", 100.0, like="gqcnn2-d", **nothing),
+             Step("train-c-s0", "train", 500.0, like="improved-d", **nothing),
+             Step("plan-a-s0", "plan", 70.0, like="gqcnn2-32-rank50", **nothing)]
+    for name, seconds in (("train-a-s0", 40.0), ("train-a-s1", 60.0), ("train-a-s2", 90.0)):
+        write_step(study, name, {}, seconds)
+    got = {s.name: s.estimate_s for s in estimated_from_ledger(study, steps)}
+    # the gqcnn2 run left takes the median of the three done; nothing done is like the others
+    assert got == {"train-a-s0": 100.0, "train-a-s1": 100.0, "train-a-s2": 100.0,
+                   "train-b-s0": 60.0, "train-c-s0": 500.0, "plan-a-s0": 70.0}
