@@ -99,6 +99,14 @@ def test_run_folder_and_eval(data, tmp_path, capsys):
     assert main(["eval", str(run), "--device", "cpu", "--side", "val"]) == 0
     text = capsys.readouterr().out
     assert "raw (T = 1)" in text and "fitted on these same rows" in text and "held out" in text
+    # a copy of the checkpoints and the files that describe them, without the training log
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    for name in ("config.json", "split.json", "normalisation.json", "best.pt"):
+        shutil.copy(run / name, copy / name)
+    assert main(["eval", str(copy), "--json", "--device", "cpu", "--side", "val"]) == 0
+    assert json.loads(capsys.readouterr().out)["accuracy"] == report["accuracy"]
+    assert (copy / "roc.png").is_file() and not (copy / "learning_curves.png").exists()
 
 
 def test_a_copied_run_resumes_in_the_copy_and_leaves_the_original_alone(data, tmp_path):

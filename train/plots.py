@@ -22,15 +22,18 @@ def _save(fig, path: Path) -> Path:
 
 def write_plots(run: Path, labels: np.ndarray, probs: np.ndarray, calibrated: np.ndarray,
                 temperature: float) -> list[Path]:
-    """calibration.png, roc.png, pr.png and learning_curves.png in `run`; returns their paths.
+    """calibration.png, roc.png, pr.png and, where the run folder holds its log.csv (a copy may
+    hold only the checkpoints), learning_curves.png in `run`; returns their paths.
     labels (N,) 0/1, probs (N,) raw and calibrated (N,) temperature-scaled P(robust)."""
     import matplotlib
 
     matplotlib.use("Agg")
-    return [plot_calibration(run / "calibration.png", labels, probs, calibrated, temperature),
-            plot_roc(run / "roc.png", labels, probs),
-            plot_precision_recall(run / "pr.png", labels, probs),
-            plot_learning_curves(run / "learning_curves.png", run / "log.csv")]
+    paths = [plot_calibration(run / "calibration.png", labels, probs, calibrated, temperature),
+             plot_roc(run / "roc.png", labels, probs),
+             plot_precision_recall(run / "pr.png", labels, probs)]
+    if (run / "log.csv").is_file():
+        paths.append(plot_learning_curves(run / "learning_curves.png", run / "log.csv"))
+    return paths
 
 
 def plot_calibration(path: Path, labels: np.ndarray, probs: np.ndarray, calibrated: np.ndarray,
