@@ -203,3 +203,21 @@ def test_on_policy_build_resumes_to_the_uninterrupted_build(meshes, tmp_path):
     from datagen.verify import verify_dataset
 
     assert verify_dataset(out).ok
+
+
+def test_rank_rows_scores_each_images_best_row(monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
+    from rank_rows import report, top_one
+
+    # image 5: its best-scored row succeeds; image 6: it collides; image 7 has no success at all
+    label = np.array([1, 0, 0, 0, 1, 0, 0])
+    score = np.array([2.0, 1.0, 0.0, 3.0, 1.0, -1.0, 0.5])
+    image = np.array([5, 5, 5, 6, 6, 7, 7])
+    free = np.array([True, True, False, False, True, True, True])
+    assert top_one(label, score, image) == pytest.approx(1 / 3)
+    got = report({"label": label, "image_id": image, "collision_free": free}, score)
+    # within: image 5 ranks its positive first (1.0), image 6 last (0.0); among collision-free
+    # rows image 6 keeps its positive alone and drops out
+    assert got["auc_within_image"] == 0.5 and got["images_ranked"] == 2
+    assert got["auc_within_image_collision_free"] == 1.0
+    assert got["images_ranked_collision_free"] == 1 and got["top1"] == pytest.approx(1 / 3)
