@@ -307,11 +307,15 @@ def test_a_grouped_permutation_deals_runs_of_one_image():
     images = np.repeat([10, 11, 12, 13, 14], [9, 3, 5, 1, 6])[rng.permutation(24)]
     perm = grouped_permutation(images, 4, np.random.default_rng(1))
     np.testing.assert_array_equal(np.sort(perm), np.arange(24))  # every position once
-    dealt = images[perm]
-    runs = np.split(dealt, np.flatnonzero(dealt[1:] != dealt[:-1]) + 1)
     # an image of n rows comes as ceil(n / 4) runs, 3 + 1 + 2 + 1 + 2 = 9 in all; two runs of
-    # one image that happen to be dealt side by side read as one here
-    assert 5 <= len(runs) <= 9
+    # one image dealt side by side read as one here, so a draw shows at most 9 segments, and
+    # over 50 draws some show all 9 (whole images, uncut, would always show 5)
+    def segments(dealt):
+        return len(np.split(dealt, np.flatnonzero(dealt[1:] != dealt[:-1]) + 1))
+
+    counts = [segments(images[grouped_permutation(images, 4, np.random.default_rng(s))])
+              for s in range(50)]
+    assert max(counts) == 9 and min(counts) > 5
     whole = grouped_permutation(images, 24, np.random.default_rng(1))  # runs hold whole images
     assert len(np.split(images[whole], np.flatnonzero(np.diff(images[whole])) + 1)) == 5
 
