@@ -175,8 +175,10 @@ def seeds_of(b: Budget, **kw) -> list[RunSpec]:
     return [RunSpec(seed=s, **kw) for s in b.seeds]
 
 
-def design(b: Budget, claims: tuple[str, ...]) -> list[Cell]:
-    """Every claim's table rows and their runs (claims 4 and 5 read the runs of the others)."""
+def design(b: Budget, claims: tuple[str, ...],
+           one_seed: frozenset[str] = frozenset()) -> list[Cell]:
+    """Every claim's table rows and their runs (claims 4 and 5 read the runs of the others);
+    the claims in `one_seed` (of ADAPTIVE, see decide_seeds) run their first seed only."""
     main, cells = main_data(b), []
     for arch in ("gqcnn2", "improved"):  # 1: architecture, no augmentation, three splits
         cells += [Cell("1", {"arch": arch, "split": s}, seeds_of(b, data=main, arch=arch,
@@ -206,10 +208,76 @@ def design(b: Budget, claims: tuple[str, ...]) -> list[Cell]:
         cells.append(Cell("9", {"train_data": "onpolicy" if data.onpolicy else "mesh"},
                           [RunSpec(data=data, arch="gqcnn2", aug="none", split="object",
                                    seed=b.seeds[0])]))
+    for cell in cells:
+        if cell.claim in one_seed and cell.claim in ADAPTIVE:
+            cell.runs = cell.runs[:1]
     wanted = set(claims) | ({"2"} if "4" in claims else set())
     if "5" in claims:
         wanted |= {"1", "2"}
     return [c for c in cells if c.claim in wanted]
+
+
+# Claims 6 to 8 ask what the paper left open, so no figure of its sizes their effects in advance.
+# Their runs past the first seed are kept only where the first seed's effect is small: under 2
+# points of test accuracy (three seeds wherever the effect tested is under 2 points) or under
+# twice the sd of a difference of two one-seed runs, the seed sd pooled over claims 1 to 3's
+# cells. The decision is made once the claim's first seeds and two seeds of some cell of claims
+# 1 to 3 are done, and kept (WORK/seeds.json, copied to the ledger) however the sd moves later.
+ADAPTIVE = ("6", "7", "8")
+SMALL_EFFECT = 0.02
+
+
+def one_seed_claims(study: Study) -> frozenset[str]:
+    path = study.work / "seeds.json"
+    decisions = json.loads(path.read_text()) if path.is_file() else {}
+    return frozenset(c for c, d in decisions.items() if d["seeds"] == 1)
+
+
+def _test_accuracy(study: Study, run: RunSpec) -> float | None:
+    return (json.loads(step_file(study, f"train-{run.name}").read_text())["result"]["test"]
+            ["accuracy"] if is_done(study, f"train-{run.name}") else None)
+
+
+def pooled_seed_sd(study: Study) -> tuple[float, int] | None:
+    """The sd of test accuracy over seeds pooled over claims 1 to 3's cells (variances weighted
+    by their degrees of freedom) and its degrees of freedom; None before any cell has two."""
+    squares, dof = 0.0, 0
+    for cell in design(study.budget, ("1", "2", "3")):
+        values = [a for a in (_test_accuracy(study, r) for r in cell.runs) if a is not None]
+        if len(values) > 1:
+            squares += float(np.var(values, ddof=1)) * (len(values) - 1)
+            dof += len(values) - 1
+    return (float(np.sqrt(squares / dof)), dof) if dof else None
+
+
+def first_seed_effect(study: Study, claim: str) -> float | None:
+    """The claim's last row against its first at the first seed, in test accuracy: 6 all the
+    training objects - 1/8; 7 64 px - 32 px; 8 converged - fixed-25 labels (both scored on the
+    converged ones). None until both runs are done."""
+    cells = [c for c in design(study.budget, (claim,)) if c.claim == claim]
+    last, first = (_test_accuracy(study, c.runs[0]) for c in (cells[-1], cells[0]))
+    return None if last is None or first is None else last - first
+
+
+def decide_seeds(study: Study) -> dict:
+    """Decide, once, each of ADAPTIVE's claims whose first-seed effect can be judged (above)."""
+    from datagen.atomic import write_json_atomic
+
+    path = study.work / "seeds.json"
+    decisions = json.loads(path.read_text()) if path.is_file() else {}
+    pooled = pooled_seed_sd(study)
+    for claim in ADAPTIVE:
+        effect = first_seed_effect(study, claim) if claim in study.claims else None
+        if claim in decisions or effect is None or pooled is None or len(study.budget.seeds) < 2:
+            continue
+        threshold = max(SMALL_EFFECT, 2 * np.sqrt(2) * pooled[0])
+        decisions[claim] = {"effect": effect, "seed_sd": pooled[0], "seed_sd_dof": pooled[1],
+                            "threshold": float(threshold),
+                            "seeds": 1 if abs(effect) >= threshold else len(study.budget.seeds)}
+        write_json_atomic(path, decisions)
+        if study.ledger:
+            record_in_ledger(study, None)
+    return decisions
 
 
 def plan_models(b: Budget, cells: list[Cell], claims: tuple[str, ...]) -> list[RunSpec]:
@@ -329,7 +397,7 @@ def study_steps(study: Study) -> list[Step]:
                                train_mesh_step, train_step)
 
     b = study.budget
-    cells = design(b, study.claims)
+    cells = design(b, study.claims, one_seed_claims(study))
     runs = unique_runs(cells)
     steps = []
     if b.pybullet:
@@ -452,7 +520,7 @@ def print_plan(study: Study, steps: list[Step], show_done: bool = True) -> None:
             print(f"  {step.name:60s} {state}")
     for kind, (spent, rest) in by_kind.items():
         print(f"  {kind:8s} spent {spent / 3600:6.2f} h, left ~{rest / 3600:6.2f} h")
-    cells = design(study.budget, study.claims)
+    cells = design(study.budget, study.claims, one_seed_claims(study))
     rows = estimated_rows(study, main_data(study.budget))
     n_steps = frozen_run_steps(study, cells)
     trials = trials_per_object(study, len(plan_models(study.budget, cells, study.claims)))
@@ -460,6 +528,16 @@ def print_plan(study: Study, steps: list[Step], show_done: bool = True) -> None:
           f"{n_steps * study.budget.batch / (0.8 * rows):.1f} epochs of the main dataset's "
           f"training side ({rows} rows{'' if rows in study.measured['rows'].values() else ', estimated'}); "
           f"{trials} plan eval trials per held-out object")
+    path = study.work / "seeds.json"
+    decisions = json.loads(path.read_text()) if path.is_file() else {}
+    for claim in (c for c in ADAPTIVE if c in study.claims and len(study.budget.seeds) > 1):
+        if claim in decisions:
+            d = decisions[claim]
+            print(f"  claim {claim}: first seed's effect {100 * d['effect']:+.1f} points against "
+                  f"{100 * d['threshold']:.1f} (seed sd {100 * d['seed_sd']:.1f}): "
+                  f"{'one seed' if d['seeds'] == 1 else 'all seeds'}")
+        else:
+            print(f"  claim {claim}: all seeds until its first seed's effect is known")
     extra = sum(s.estimate_s for s in left if s.extra)
     total = sum(v[1] for v in by_kind.values()) - extra
     b = study.budget
@@ -494,12 +572,17 @@ REMADE = ("meshes-", "build-", "measure-", "report")  # files the later steps re
 # machine's rates (a measurement that sizes the study is taken from the ledger, above)
 
 
-def record_in_ledger(study: Study, name: str) -> None:
+FROZEN = ("budget.json", "run-steps.json", "seeds.json")  # decisions kept beside the steps
+
+
+def record_in_ledger(study: Study, name: str | None) -> None:
+    """Copy step `name`'s result (None: only the decisions, FROZEN) to the ledger."""
     from datagen.atomic import write_text_atomic
 
     ledger = study.ledger
-    write_text_atomic(ledger / "steps" / f"{name}.json", step_file(study, name).read_text())
-    for extra in ("budget.json", "run-steps.json"):
+    if name is not None:
+        write_text_atomic(ledger / "steps" / f"{name}.json", step_file(study, name).read_text())
+    for extra in FROZEN:
         if (study.work / extra).is_file():
             write_text_atomic(ledger / extra, (study.work / extra).read_text())
 
@@ -511,9 +594,9 @@ def import_ledger(study: Study) -> list[str]:
     if not held:
         return []
     (study.work / "steps").mkdir(parents=True, exist_ok=True)
-    frozen = ledger / "run-steps.json"
-    if frozen.is_file() and not (study.work / "run-steps.json").is_file():
-        (study.work / "run-steps.json").write_text(frozen.read_text())
+    for name in FROZEN[1:]:
+        if (ledger / name).is_file() and not (study.work / name).is_file():
+            (study.work / name).write_text((ledger / name).read_text())
     taken = []
 
     def take(name: str) -> None:
@@ -561,6 +644,7 @@ def run_study(study: Study, max_steps: int | None = None) -> int:
     ran = 0
     while max_steps is None or ran < max_steps:
         load_measured(study)
+        decide_seeds(study)
         steps = study_steps(study)
         todo = [s for s in steps if not is_done(study, s.name)]
         if not todo:
@@ -605,7 +689,7 @@ def partial_report(study: Study) -> list[str]:
     """study.json and figures/ from the claims that are complete (`--report`)."""
     from study_report import write_report
 
-    cells = design(study.budget, study.claims)
+    cells = design(study.budget, study.claims, one_seed_claims(study))
     claims = complete_claims(study, cells)
     kept = [c for c in cells if c.claim in claims or (c.claim == "2" and "4" in claims)]
     models = [r for r in plan_models(study.budget, cells, study.claims)

@@ -91,6 +91,10 @@ def _differences(tables: dict) -> dict:
     a, b = _find(t, aug="sym,multz"), _find(t, aug="sym,mult")
     if a and b:
         out["3: sym,multz - sym,mult, image"] = _difference(a, b)
+    t = tables.get("6", [])
+    if len(t) > 1:
+        out[f"6: all - {t[0]['train_share']:g} of the training objects, object"] = _difference(
+            t[-1], t[0])
     t = tables.get("7", [])
     a, b = _find(t, px=64), _find(t, px=32)
     if a and b:
@@ -174,6 +178,15 @@ def _still_learning(study: Study, runs: list) -> dict:
     return {"runs": len(runs), "best_in_last_tenth": len(late), "names": late}
 
 
+def _seed_decisions(study: Study) -> dict:
+    """Claims 6 to 8: their first seed's effect, the threshold, and the seeds run (study.py's
+    decide_seeds)."""
+    for folder in (study.work, study.ledger):
+        if folder and (folder / "seeds.json").is_file():
+            return json.loads((folder / "seeds.json").read_text())
+    return {}
+
+
 def _rank_correlation(x: list[float], y: list[float]) -> float | None:
     if len(x) < 3:
         return None
@@ -209,6 +222,7 @@ def write_report(study: Study, cells, models, main_spec, complete: list | None =
             "val_accuracy": _rank_correlation([p["val_accuracy"] for p in planning], success),
             "test_accuracy": _rank_correlation([p["test_accuracy"] for p in planning], success)},
         "runs": {name: _result(study, f"train-{name}") for name in runs},
+        "seed_decisions": _seed_decisions(study),
     }
     from study_figures import write_figures
 

@@ -166,3 +166,35 @@ def test_steps_left_are_estimated_by_the_done_steps_they_are_like(tmp_path, monk
     # the gqcnn2 run left takes the median of the three done; nothing done is like the others
     assert got == {"train-a-s0": 100.0, "train-a-s1": 100.0, "train-a-s2": 100.0,
                    "train-b-s0": 60.0, "train-c-s0": 500.0, "plan-a-s0": 70.0}
+
+
+def test_claims_6_to_8_run_one_seed_only_where_the_first_seed_shows_a_large_effect(tmp_path,
+                                                                                  monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
+    from study import BUDGETS, Study, decide_seeds, design, one_seed_claims, write_step
+
+    study = Study(tmp_path, BUDGETS["cpu"], ("1", "2", "3", "6", "7", "8"))
+    (tmp_path / "steps").mkdir()
+
+    def done(run: str, accuracy: float) -> None:
+        write_step(study, f"train-{run}", {"test": {"accuracy": accuracy}}, 1.0)
+
+    main = "g12-i1-px32-default"
+    for seed, accuracy in enumerate((0.76, 0.77, 0.78)):  # a seed sd of 1 point
+        done(f"gqcnn2-none-image-{main}-s{seed}", accuracy)
+    done(f"improved-none-object-{main}-s0", 0.78)
+    assert decide_seeds(study) == {}  # no claim has both first-seed runs yet
+    done("improved-none-object-g12-i1-px64-default-s0", 0.82)  # claim 7: +4 points
+    done("improved-none-object-g12-i1-px32-fixed25-s0", 0.77)  # claim 8: +1 point
+    decisions = decide_seeds(study)
+    # the threshold is 2 sqrt(2) x the pooled sd (2.8 points), above the 2 points
+    assert decisions["7"]["seeds"] == 1 and decisions["8"]["seeds"] == 3
+    assert abs(decisions["7"]["threshold"] - 2 * 2 ** 0.5 * 0.01) < 1e-9
+    assert "6" not in decisions and one_seed_claims(study) == {"7"}
+    cells = {c.claim: c for c in design(study.budget, study.claims, one_seed_claims(study))
+             if c.row.get("px") == 64 or c.row.get("train_labels") == "fixed25"}
+    assert [r.seed for r in cells["7"].runs] == [0] and [r.seed for r in cells["8"].runs] == [0, 1, 2]
+    # a decision stands however the pooled sd moves afterwards
+    done(f"gqcnn2-none-pose-{main}-s0", 0.60)
+    done(f"gqcnn2-none-pose-{main}-s1", 0.80)
+    assert decide_seeds(study)["7"] == decisions["7"]
