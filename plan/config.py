@@ -17,6 +17,7 @@ from typing import Any
 from datagen.config import (SAMPLER_ORDERED, SAMPLER_RULES, Rule, SamplerConfig, above,
                             check_rules, integer_at_least, load_yaml_config, one_of)
 from plan.inference import INFERENCE_CHOICES
+from plan.model import VIEWS
 from plan.policy import FINAL_CHOICES, POLICIES
 
 
@@ -62,6 +63,9 @@ class PlanConfig:
     # would meet a surface the depth image shows on its way down the optical axis
     # (datagen/image_grasps.py clear_of_surface); false: Dex-Net 2.0's policy, the network alone
     free_space: bool = False
+    # 1: score each grasp's crop; 2: the mean over it and its 180-degree turn (the same grasp,
+    # jaws swapped); 4: also its two mirror images (plan/model.py symmetric_views)
+    views: int = 1
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -106,6 +110,7 @@ PLAN_RULES: dict[str, Rule] = {
     "cem.final_choice": one_of(FINAL_CHOICES),
     "inference": one_of(INFERENCE_CHOICES),
     "fast_inference": one_of(INFERENCE_CHOICES),
+    "views": (lambda v: v in VIEWS, "1, 2 or 4"),
 }
 # the `fast` policy's section takes cem's rules
 PLAN_RULES.update({key.replace("cem.", "fast.", 1): rule for key, rule in list(PLAN_RULES.items())

@@ -217,7 +217,7 @@ def run_trial(trial: int, policies: list[str], objects: list[HeldOutObject],
                 inference = POLICIES[policy].inference(config.plan)
                 plan = plan_grasp(scene.depth, scene.intr,
                                   model.scorer(scene.depth, scene.intr, config.plan.batch_size,
-                                               inference),
+                                               inference, config.plan.views),
                                   config.plan, model.max_width, plan_rng, segmask,
                                   policy=policy, num_candidates=count,
                                   gripper=model.build.gripper,

@@ -99,12 +99,18 @@ class PlanningModel:
         return np.concatenate(out) if out else np.zeros(0, dtype=np.float32)
 
     def scorer(self, depth: np.ndarray, intr: np.ndarray, batch_size: int = 256,
-               inference: str | None = None):
+               inference: str | None = None, views: int = 1):
         """score(grasps) -> (n,) for one image, for the policies in plan/policy.py; the network
-        runs by inference path `inference` (None or "eager": as loaded, float32)."""
+        runs by inference path `inference` (None or "eager": as loaded, float32). With `views`
+        2 or 4 a grasp's score is the mean probability over its crop's symmetric views
+        (`symmetric_views`)."""
         def score(grasps: ImageGrasps) -> np.ndarray:
             images, z = self.crops(depth, intr, grasps)
-            return self.predict(images, z, batch_size, inference)
+            if views == 1:
+                return self.predict(images, z, batch_size, inference)
+            p = self.predict(symmetric_views(images, views), np.tile(z, views), batch_size,
+                             inference)
+            return p.reshape(views, len(z)).mean(axis=0)
         return score
 
     def training_object_ids(self) -> set[int]:
@@ -125,6 +131,22 @@ class PlanningModel:
         check_same_dataset(split, dataset, self.run)
         train_rows, _ = split_rows(dataset, split)
         return set(np.unique(dataset.ids["object_id"][train_rows]).tolist())
+
+
+VIEWS = (1, 2, 4)
+
+
+def symmetric_views(images: np.ndarray, views: int) -> np.ndarray:
+    """(views * n, S, S): crops (n, S, S) (each centred on its grasp, the jaw axis along the
+    rows), then each turned by 180 degrees (views >= 2: the same grasp with its jaws swapped),
+    then mirrored across the jaw axis and across the axis between the jaws (views 4: the
+    grasp on the mirror image of the scene, which has the same robust quality). The networks are
+    trained without the `sym` augmentation unless asked, so the views score a grasp
+    differently; their mean is a free ensemble (docs/planning.md measures it)."""
+    if views not in VIEWS:
+        raise ValueError(f"views {views}: give one of {', '.join(map(str, VIEWS))}.")
+    turned = [images, images[:, ::-1, ::-1], images[:, ::-1, :], images[:, :, ::-1]][:views]
+    return np.ascontiguousarray(np.concatenate(turned))
 
 
 def planning_crops(depth: np.ndarray, intr: np.ndarray, grasps: ImageGrasps, max_width: float,

@@ -55,6 +55,7 @@ PLAN_BAD = {
     "cem.num_gmm_samples": 0, "cem.elite_frac": 0.0, "cem.gmm_component_frac": 1.5,
     "cem.gmm_reg_covar": 0.0, "cem.segmask_tries": -1, "cem.final_choice": "first",
     "sampler.width_depth": "table", "inference": "tensorrt", "fast_inference": "gpu",
+    "views": 3,
 }
 PLAN_BAD.update({key.replace("cem.", "fast.", 1): value for key, value in list(PLAN_BAD.items())
                  if key.startswith("cem.")})  # the fast policy's section takes cem's rules

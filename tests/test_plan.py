@@ -377,3 +377,26 @@ def test_free_space_planning_never_scores_a_grasp_that_meets_the_block():
     assert clear_of_surface(depth, intr, plan.grasps(), GRIPPER)[0]
     with pytest.raises(ValueError, match="gripper"):
         plan_grasp(depth, intr, network, config, GRIPPER.max_width, np.random.default_rng(0))
+
+
+def test_a_crop_turned_by_180_degrees_is_the_same_grasp_with_its_jaws_swapped(box_scene):
+    """symmetric_views' second view is physically the same grasp: the crop of the grasp at angle
+    + pi (its jaws exchanged) equals the crop turned by 180 degrees."""
+    from plan.model import symmetric_views
+
+    _, _, _, _, intr, depth = box_scene
+    rng = np.random.default_rng(3)
+    grasps = ImageGrasps.make(rng.uniform(250, 350, (12, 2)), rng.uniform(-np.pi, np.pi, 12),
+                              np.full(12, float(depth[300, 300]) + 0.01))
+    swapped = ImageGrasps.make(grasps.centers, grasps.angles + np.pi, grasps.depths)
+    images, z = planning_crops(depth, intr, grasps, GRIPPER.max_width, 96, 32)
+    turned, z_turned = planning_crops(depth, intr, swapped, GRIPPER.max_width, 96, 32)
+    views = symmetric_views(images, 4)
+    assert views.shape == (48, 32, 32) and np.array_equal(views[:12], images)
+    assert np.allclose(z_turned, z)
+    err = np.abs(views[12:24] - turned)
+    assert np.median(err) < 1e-6 and np.mean(err < 1e-4) > 0.99  # interpolation at the edges
+    assert np.array_equal(views[24:36], images[:, ::-1, :])  # the mirror images
+    assert np.array_equal(views[36:], images[:, :, ::-1])
+    with pytest.raises(ValueError, match="views 3"):
+        symmetric_views(images, 3)

@@ -450,3 +450,29 @@ def test_free_space_flag_sets_and_overrides_the_configs_key(run, scene, meshes, 
         assert settings["config"]["plan"]["free_space"] is expected
         assert settings["config"]["plan"]["rank_samples"] == 10  # the config's other keys stay
     capsys.readouterr()
+
+
+def test_scoring_over_symmetric_views_is_the_mean_over_the_turned_crops(run, scene):
+    from plan.config import PlanConfig
+    from plan.grasps import sample_image_grasps
+    from plan.images import inpaint, read_intrinsics
+    from plan.model import load_planning_model, symmetric_views
+
+    model = load_planning_model(run, "cpu")
+    depth = inpaint(np.load(scene / "depth.npy"), 0.5)
+    intr = read_intrinsics(scene / "camera.intr", None, depth.shape)
+    grasps, _ = sample_image_grasps(depth, intr, 20, PlanConfig().sampler, model.max_width,
+                                    np.random.default_rng(0))
+    assert len(grasps) > 5
+    images, z = model.crops(depth, intr, grasps)
+    one = model.scorer(depth, intr)(grasps)
+    two = model.scorer(depth, intr, views=2)(grasps)
+    expected = (model.predict(images, z) + model.predict(images[:, ::-1, ::-1], z)) / 2
+    np.testing.assert_allclose(two, expected, rtol=1e-5)
+    np.testing.assert_allclose(one, model.predict(images, z), rtol=1e-6)
+    four = model.scorer(depth, intr, views=4)(grasps)
+    np.testing.assert_allclose(four, model.predict(symmetric_views(images, 4), np.tile(z, 4))
+                               .reshape(4, -1).mean(0), rtol=1e-5)
+    # the turned grasp (jaws swapped) scores alike with two views, up to interpolation
+    swapped = ImageGrasps.make(grasps.centers, grasps.angles + np.pi, grasps.depths)
+    assert np.median(np.abs(model.scorer(depth, intr, views=2)(swapped) - two)) < 1e-4
