@@ -7,7 +7,7 @@ image, then score any number of runs on them:
 
     datagen build --meshes HELDOUT --out heldout-op --on-policy --guiding-fraction 0.1 \\
         --images-per-pose 1 --grasps-per-object 12
-    python benchmarks/rank_rows.py --data heldout-op --model RUN[,RUN...] [--json F]
+    python benchmarks/rank_rows.py --data heldout-op --model RUN[,RUN...] [--views 2|4] [--json F]
 
 Per model, over the image-sampled rows (`benchmarks/onpolicy_report.py` tells them from the
 mesh-sampled ones; a row's label is success as `plan eval` counts it, since a colliding or
@@ -32,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from datagen.manifest import Manifest  # noqa: E402
 from datagen.shards import DatasetError, iter_shards  # noqa: E402
 from onpolicy_report import image_grasp_id_set  # noqa: E402
+from plan.model import symmetric_views  # noqa: E402
 from train.checkpoint import load_network  # noqa: E402
 from train.metrics import margins, roc_auc, within_group_auc  # noqa: E402
 from train.normalisation import load_normalisation, network_inputs  # noqa: E402
@@ -52,8 +53,16 @@ def image_rows(folder: Path) -> dict[str, np.ndarray]:
 
 
 @torch.no_grad()
-def scores(run: Path, rows: dict[str, np.ndarray], batch: int = 512) -> np.ndarray:
-    """(n,) log-odds of the run's best checkpoint for every row."""
+def scores(run: Path, rows: dict[str, np.ndarray], batch: int = 512, views: int = 1) -> np.ndarray:
+    """(n,) log-odds of the run's best checkpoint for every row; with `views` 2 or 4, of the
+    mean probability over each crop's symmetric views (plan/model.py symmetric_views, the
+    planner's `views`)."""
+    if views > 1:
+        turned = dict(rows, depth_ims=symmetric_views(rows["depth_ims"], views),
+                      grasp_depth=np.tile(rows["grasp_depth"], views))
+        p = 1 / (1 + np.exp(-scores(run, turned, batch).astype(np.float64)))
+        p = np.clip(p.reshape(views, -1).mean(axis=0), 1e-12, 1 - 1e-12)
+        return np.log(p) - np.log1p(-p)
     network, checkpoint = load_network(run / "best.pt")
     if checkpoint["out_size"] != rows["depth_ims"].shape[1]:
         raise DatasetError(f"--model {run}: trained on {checkpoint['out_size']} px crops, the "
@@ -88,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", required=True, help="an on-policy dataset of held-out meshes")
     parser.add_argument("--model", required=True, help="run folder(s), comma-separated")
+    parser.add_argument("--views", type=int, default=1, choices=(1, 2, 4), help="score each "
+                        "row by the mean over its crop's symmetric views (the planner's views)")
     parser.add_argument("--json", help="write the report here too")
     args = parser.parse_args(argv)
     try:
@@ -104,7 +115,9 @@ def main(argv: list[str] | None = None) -> int:
                   "collision_free_rate": float(rows["collision_free"].mean()),
                   "oracle_top1": oracle, "random_top1": float(np.mean([label[image == i].mean()
                                                                        for i in images])),
-                  "models": {str(run): report(rows, scores(run, rows)) for run in runs}}
+                  "views": args.views,
+                  "models": {str(run): report(rows, scores(run, rows, views=args.views))
+                             for run in runs}}
     except (DatasetError, FileNotFoundError) as exc:
         print(f"rank_rows: {exc}", file=sys.stderr)
         return 2
