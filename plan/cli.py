@@ -45,6 +45,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="folder for depth.npy, depth.png, camera.intr, "
                    "segmask.png")
     s.add_argument("--seed", type=int, default=0, help="stable pose and camera draw")
+    s.add_argument("--tilt", type=float, help="camera tilt in degrees, the angle between the "
+                   "optical axis and the table normal (default: drawn from datagen's render "
+                   "range, 0 to 15)")
     e = sub.add_parser("eval", help="success of planned grasps in simulation on held-out meshes")
     e.add_argument("--model", required=True,
                    help="run folder written by train fit (a comma list: an ensemble, the mean "
@@ -120,6 +123,8 @@ def _grasp(args: argparse.Namespace) -> int:
 
 
 def _scene(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     import cv2
     import numpy as np
 
@@ -131,6 +136,11 @@ def _scene(args: argparse.Namespace) -> int:
     from plan.images import write_intrinsics
 
     config = BuildConfig()
+    if args.tilt is not None:
+        if not 0 <= args.tilt < 80:
+            raise EvalError(f"--tilt {args.tilt:g}: give degrees from 0 to below 80 (the camera "
+                            "must see the table).")
+        config.render = replace(config.render, polar_min_deg=args.tilt, polar_max_deg=args.tilt)
     if not Path(args.mesh).is_file():
         raise EvalError(f"--mesh {args.mesh}: no such file; give a mesh file.")
     try:
@@ -150,8 +160,16 @@ def _scene(args: argparse.Namespace) -> int:
     mask = object_mask(scene).astype(np.uint8) * 255  # the object's pixels, as plan eval's
     cv2.imwrite(str(out / "segmask.png"), mask)
     print(f"wrote {out}/depth.npy (metres), depth.png (mm), camera.intr, segmask.png: "
-          f"{obj.name} in stable pose {scene.pose_index}")
+          f"{obj.name} in stable pose {scene.pose_index}, camera tilted "
+          f"{_tilt_deg(scene.camera_pose):.1f} deg")
     return 0
+
+
+def _tilt_deg(camera_pose) -> float:
+    """The angle between a camera's optical axis (its +z, looking down) and the table normal."""
+    import numpy as np
+
+    return float(np.degrees(np.arccos(np.clip(-camera_pose[2, 2], -1.0, 1.0))))
 
 
 def _eval(args: argparse.Namespace) -> int:

@@ -476,3 +476,27 @@ def test_scoring_over_symmetric_views_is_the_mean_over_the_turned_crops(run, sce
     # the turned grasp (jaws swapped) scores alike with two views, up to interpolation
     swapped = ImageGrasps.make(grasps.centers, grasps.angles + np.pi, grasps.depths)
     assert np.median(np.abs(model.scorer(depth, intr, views=2)(swapped) - two)) < 1e-4
+
+
+@pytest.mark.parametrize("tilt", [0.0, 12.0])
+def test_plan_scene_tilts_the_camera_as_asked(tilt, tmp_path, capsys):
+    """The table plane back-projected from `plan scene --tilt` depth is `tilt` degrees from the
+    optical axis; a tilt past what sees the table is one sentence."""
+    from plan.images import read_intrinsics
+
+    out = tmp_path / "scene"
+    mesh = str(Path(__file__).resolve().parents[1] / "meshes" / "jenga.obj")
+    assert plan_main(["scene", "--mesh", mesh, "--out", str(out), "--tilt", str(tilt)]) == 0
+    assert f"camera tilted {tilt:.1f} deg" in capsys.readouterr().out
+    depth = np.load(out / "depth.npy")
+    fx, fy, cx, cy = read_intrinsics(out / "camera.intr", None, depth.shape)
+    import cv2
+
+    table = cv2.imread(str(out / "segmask.png"), cv2.IMREAD_UNCHANGED) == 0
+    v, u = np.nonzero(table)
+    z = depth[v, u]
+    points = np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], 1)
+    normal = np.linalg.svd(points - points.mean(0), full_matrices=False)[2][-1]
+    assert abs(np.degrees(np.arccos(abs(normal[2]))) - tilt) < 0.05
+    assert plan_main(["scene", "--mesh", mesh, "--out", str(out), "--tilt", "85"]) == 2
+    assert "--tilt 85" in capsys.readouterr().err
