@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from datagen.manifest import Manifest  # noqa: E402
 from datagen.onpolicy import possible_image_grasp_ids  # noqa: E402
-from datagen.shards import iter_shards  # noqa: E402
+from datagen.shards import DatasetError, iter_shards  # noqa: E402
 
 FIELDS = ("depth_ims", "grasp_depth", "grasp_id", "label", "collision_free", "robust_samples",
           "quality")
@@ -39,21 +39,26 @@ def image_grasp_id_set(manifest: Manifest) -> np.ndarray:
     return np.sort(np.array(ids, dtype=np.int64))
 
 
-def image_rows(folder: Path) -> dict[str, np.ndarray]:
-    """The image-sampled rows' fields, plus their depth offset (metres)."""
+def image_sampled_rows(folder: Path, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """`fields` of the image-sampled rows of an on-policy dataset (DatasetError if it is not)."""
     manifest = Manifest.read(folder)
     if not manifest.config.get("onpolicy", {}).get("enabled"):
-        raise SystemExit(f"{folder} was not built with --on-policy; give an on-policy dataset.")
+        raise DatasetError(f"{folder}: not built with --on-policy; build the rows with "
+                           "`datagen build --on-policy`.")
     known = image_grasp_id_set(manifest)
-    parts = []
-    for shard in iter_shards(folder, FIELDS):
-        keep = np.isin(shard["grasp_id"], known)
-        part = {name: shard[name][keep] for name in FIELDS if name != "depth_ims"}
-        h, w = shard["depth_ims"].shape[1:]
-        middle = shard["depth_ims"][keep][:, h // 2 - 1:h // 2 + 1, w // 2 - 1:w // 2 + 1]
-        part["offset"] = part["grasp_depth"] - middle.reshape(len(middle), -1).min(axis=1)
-        parts.append(part)
-    return {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
+    parts = [{name: shard[name][np.isin(shard["grasp_id"], known)] for name in fields}
+             for shard in iter_shards(folder, fields)]
+    return {name: np.concatenate([p[name] for p in parts]) for name in fields}
+
+
+def image_rows(folder: Path) -> dict[str, np.ndarray]:
+    """The image-sampled rows' fields (FIELDS but the crops), plus their depth offset (metres)."""
+    rows = image_sampled_rows(folder, FIELDS)
+    depth = rows.pop("depth_ims")
+    h, w = depth.shape[1:]
+    middle = depth[:, h // 2 - 1:h // 2 + 1, w // 2 - 1:w // 2 + 1]
+    rows["offset"] = rows["grasp_depth"] - middle.reshape(len(middle), -1).min(axis=1)
+    return rows
 
 
 def breakdown(rows: dict[str, np.ndarray], edges_mm: list[float]) -> list[dict]:

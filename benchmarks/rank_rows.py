@@ -29,9 +29,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from datagen.manifest import Manifest  # noqa: E402
-from datagen.shards import DatasetError, iter_shards  # noqa: E402
-from onpolicy_report import image_grasp_id_set  # noqa: E402
+from datagen.shards import DatasetError  # noqa: E402
+from onpolicy_report import image_sampled_rows  # noqa: E402
 from plan.model import symmetric_views  # noqa: E402
 from train.checkpoint import load_network  # noqa: E402
 from train.metrics import margins, roc_auc, within_group_auc  # noqa: E402
@@ -42,14 +41,10 @@ FIELDS = ("depth_ims", "grasp_depth", "grasp_id", "label", "collision_free", "im
 
 def image_rows(folder: Path) -> dict[str, np.ndarray]:
     """The image-sampled rows of an on-policy dataset (FIELDS)."""
-    manifest = Manifest.read(folder)
-    if not manifest.config.get("onpolicy", {}).get("enabled"):
-        raise DatasetError(f"--data {folder}: not built with --on-policy; build the rows with "
-                           "`datagen build --on-policy`.")
-    known = image_grasp_id_set(manifest)
-    parts = [{name: shard[name][np.isin(shard["grasp_id"], known)] for name in FIELDS}
-             for shard in iter_shards(folder, FIELDS)]
-    return {name: np.concatenate([p[name] for p in parts]) for name in FIELDS}
+    try:
+        return image_sampled_rows(folder, FIELDS)
+    except DatasetError as exc:
+        raise DatasetError(f"--data {exc}") from None
 
 
 @torch.no_grad()

@@ -204,6 +204,14 @@ def test_on_policy_build_resumes_to_the_uninterrupted_build(meshes, tmp_path):
 
     assert verify_dataset(out).ok
 
+    # the benchmarks tell its image-sampled rows from the mesh ones by their ids alone
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from onpolicy_report import image_sampled_rows
+
+    rows = image_sampled_rows(out, ("grasp_id", "image_id"))
+    assert len(rows["grasp_id"]) == mix["image_datapoints"]
+    assert np.isin(rows["grasp_id"], b["grasp_id"]).all()
+
 
 def test_rank_rows_scores_each_images_best_row(monkeypatch):
     monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
