@@ -206,7 +206,8 @@ def measure_plan_step(study: Study, main_spec: DataSpec) -> dict:
     start = time.perf_counter()
     _call(plan_main, ["eval", "--model", probe / "run", "--meshes",
                       study.work / "meshes" / "heldout", "--trials", trials, "--out",
-                      probe / "eval", "--policy", study.budget.plan_policy], "plan")
+                      probe / "eval", "--policy", study.budget.plan_policy, "--no-free-space"],
+          "plan")
     return {"s_per_trial": (time.perf_counter() - start) / trials, "policy":
             study.budget.plan_policy}
 
@@ -307,7 +308,8 @@ def plan_step(study: Study, run: RunSpec, trials_per_object: int, policies: str,
     count = len(_meshes(heldout))
     out = study.work / "plans" / (f"{run.name}-t{trials_per_object}" + (f"-{tag}" if tag else ""))
     _call(main, ["eval", "--model", run_dir(study, run), "--meshes", heldout, "--trials",
-                 trials_per_object * count, "--out", out, "--policy", policies], "plan")
+                 trials_per_object * count, "--out", out, "--policy", policies,
+                 "--no-free-space"], "plan")  # Dex-Net 2.0's policy, as every plan of the study
     report = json.loads((out / "eval.json").read_text())
     timing = {name: p.pop("mean_seconds") for name, p in report["policies"].items()}
     return {"run": run.name, "objects": report["objects"], "trials": report["trials"],

@@ -61,8 +61,10 @@ class PlanConfig:
     fast_inference: str = "auto"  # the `fast` policy's inference path (auto: the fastest here)
     # score 0, without the network, every grasp whose open gripper (the model's dataset's, boxes)
     # would meet a surface the depth image shows on its way down the optical axis
-    # (datagen/image_grasps.py clear_of_surface); false: Dex-Net 2.0's policy, the network alone
-    free_space: bool = False
+    # (datagen/image_grasps.py clear_of_surface); false (--no-free-space): Dex-Net 2.0's policy,
+    # the network alone. On by default since 2026-12-21: it raised success on the held-out
+    # objects with every network measured and halves a plan's network time (docs/planning.md)
+    free_space: bool = True
     # 1: score each grasp's crop; 2: the mean over it and its 180-degree turn (the same grasp,
     # jaws swapped); 4: also its two mirror images (plan/model.py symmetric_views)
     views: int = 1

@@ -63,7 +63,7 @@ def test_box_grasp_spans_short_side_near_middle_and_round_trips(box_scene):
                                    np.random.default_rng(0))
         return np.where(free, robust, 0.0)
 
-    plan = plan_grasp(depth, intr, analytic, PlanConfig(), GRIPPER.max_width,
+    plan = plan_grasp(depth, intr, analytic, PlanConfig(free_space=False), GRIPPER.max_width,
                       np.random.default_rng(0), policy="cem")
     assert plan.evaluations == plan.candidates + 3 * 50  # seeds, then 3 draws of 50
     centre, axis = _to_table(plan.grasps(), cam, intr)

@@ -65,7 +65,7 @@ def scene(tmp_path_factory):
 
 def test_plan_grasp_cli(run, scene, tmp_path, capsys):
     args = ["grasp", "--model", str(run), "--depth", str(scene / "depth.npy"),
-            "--intr", str(scene / "camera.intr")]
+            "--intr", str(scene / "camera.intr"), "--no-free-space"]  # Dex-Net 2.0's policy
     assert plan_main([*args, "--out", str(tmp_path / "grasp.png"), "--json"]) == 0
     plan = json.loads(capsys.readouterr().out)
     assert (tmp_path / "grasp.png").stat().st_size > 10_000
@@ -76,13 +76,18 @@ def test_plan_grasp_cli(run, scene, tmp_path, capsys):
     # the same plan twice (fixed seed), and rank/random with a mask and explicit intrinsics
     assert plan_main([*args, "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["center_px"] == plan["center_px"]
+    # by default the free-space check spares the network the grasps that meet the table
+    assert plan_main([*args[:-1], "--json"]) == 0
+    checked = json.loads(capsys.readouterr().out)
+    assert checked["candidates"] == plan["candidates"]
+    assert 0 < checked["evaluations"] <= checked["candidates"] + 150
     intr = json.loads((scene / "camera.intr").read_text())
     flags = ["--fx", str(intr["_fx"]), "--fy", str(intr["_fy"]), "--cx", str(intr["_cx"]),
              "--cy", str(intr["_cy"])]
     for policy, evaluations in (("rank", None), ("random", 0)):
         assert plan_main(["grasp", "--model", str(run), "--depth", str(scene / "depth.npy"),
                           *flags, "--segmask", str(scene / "mask.npy"), "--policy", policy,
-                          "--json"]) == 0
+                          "--json", "--no-free-space"]) == 0
         out = json.loads(capsys.readouterr().out)
         assert out["evaluations"] == (out["candidates"] if evaluations is None else evaluations)
 
@@ -345,7 +350,8 @@ def test_candidate_tables_hold_rank50s_candidates_and_pick(run, meshes, tmp_path
     objects, _ = load_heldout(meshes, model)
     evaluated = tmp_path / "eval"
     assert plan_main(["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "4",
-                      "--policy", "rank50", "--out", str(evaluated), "--quality-samples", "10"]) == 0
+                      "--policy", "rank50", "--out", str(evaluated), "--quality-samples", "10",
+                      "--no-free-space"]) == 0  # the network's own pick, unchecked
     out = tmp_path / "cands"
     args = ["--model", str(run), "--meshes", str(meshes), "--trials", "4", "--out", str(out),
             "--candidates", "70", "--samples", "10"]
