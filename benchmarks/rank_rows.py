@@ -64,7 +64,7 @@ def scores(run: Path, rows: dict[str, np.ndarray], batch: int = 512, views: int 
                            f"rows are {rows['depth_ims'].shape[1]} px; build them at its size.")
     norm = checkpoint.get("norm") or load_normalisation(run)
     out = []
-    for i in range(0, len(rows["label"]), batch):
+    for i in range(0, len(rows["grasp_depth"]), batch):
         depth = torch.from_numpy(rows["depth_ims"][i:i + batch])
         z = torch.from_numpy(rows["grasp_depth"][i:i + batch])
         out.append(network(*network_inputs(depth, z, norm)).float().numpy())

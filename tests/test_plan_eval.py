@@ -506,3 +506,21 @@ def test_plan_scene_tilts_the_camera_as_asked(tilt, tmp_path, capsys):
     assert abs(np.degrees(np.arccos(abs(normal[2]))) - tilt) < 0.05
     assert plan_main(["scene", "--mesh", mesh, "--out", str(out), "--tilt", "85"]) == 2
     assert "--tilt 85" in capsys.readouterr().err
+
+
+def test_rank_rows_scores_rows_over_their_symmetric_views(run, monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from rank_rows import scores
+
+    rng = np.random.default_rng(1)
+    rows = {"depth_ims": rng.uniform(0.6, 0.7, (600, 16, 16)).astype(np.float32),
+            "grasp_depth": rng.uniform(0.6, 0.7, 600).astype(np.float32),
+            "label": np.zeros(600, np.int64)}
+    one = scores(run, rows, batch=256)
+    turned = scores(run, dict(rows, depth_ims=np.ascontiguousarray(rows["depth_ims"][:, ::-1, ::-1])),
+                    batch=256)
+    two = scores(run, rows, batch=256, views=2)
+    sigmoid = lambda x: 1 / (1 + np.exp(-x.astype(np.float64)))  # noqa: E731
+    p = (sigmoid(one) + sigmoid(turned)) / 2
+    assert two.shape == (600,)
+    np.testing.assert_allclose(two, np.log(p / (1 - p)), rtol=1e-5, atol=1e-5)
