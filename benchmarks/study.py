@@ -776,6 +776,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"{test['ece']:.4f} -> {test['calibrated']['ece']:.4f} (T "
                   f"{test['temperature']:.3f}), {test['n']} rows, val acc "
                   f"{run['val']['accuracy']:.4f}")
+        for key, v in report["verdicts"].items():
+            paper = "" if v["paper"] is None else f", paper {100 * v['paper']:+.1f}"
+            span = (f" [{100 * v['interval'][0]:+.1f}, {100 * v['interval'][1]:+.1f}]"
+                    if v["interval"] else "")
+            print(f"  claim {key}: ours {100 * v['ours']:+.1f} points{span}{paper}: {v['verdict']}")
         late = report["still_learning"]
         print(f"  {late['best_in_last_tenth']} of {late['runs']} runs chose a checkpoint in "
               "their last tenth of steps (still learning when they stopped)")

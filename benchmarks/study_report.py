@@ -61,11 +61,80 @@ def _cell_row(study: Study, cell) -> dict:
 
 def _difference(a: dict, b: dict, metric: str = "test_accuracy") -> dict:
     """a - b of the seed means, with the standard error of that difference from the sample sds
-    (None with one seed)."""
+    (None with one seed) and its Welch-Satterthwaite degrees of freedom."""
     x, y = a[metric], b[metric]
-    se = (math.sqrt(x["sd"] ** 2 / x["n"] + y["sd"] ** 2 / y["n"])
-          if x["sd"] is not None and y["sd"] is not None else None)
-    return {"difference": x["mean"] - y["mean"], "se": se}
+    if x["sd"] is None or y["sd"] is None:
+        return {"difference": x["mean"] - y["mean"], "se": None, "dof": None}
+    vx, vy = x["sd"] ** 2 / x["n"], y["sd"] ** 2 / y["n"]
+    se = math.sqrt(vx + vy)
+    dof = ((vx + vy) ** 2 / (vx ** 2 / (x["n"] - 1) + vy ** 2 / (y["n"] - 1))
+           if vx + vy > 0 else float(x["n"] + y["n"] - 2))
+    return {"difference": x["mean"] - y["mean"], "se": se, "dof": dof}
+
+
+# The verdict rules, fixed before the study's results were read (2026-12-21). Each compared
+# difference of the paper's claims 1 to 4, with the paper's figure and the kind of its claim:
+# "higher" / "lower" (the first arm beats / trails the second) or "same" (the paper's arms within
+# a point of each other). A directional claim is reproduced when the 95% interval of our
+# difference (t with Welch's degrees of freedom) lies on the paper's side of 0, not reproduced
+# when it lies on the other side, else inconclusive; a "same" claim is reproduced when the
+# interval lies within +-EQUIVALENCE, not reproduced when it lies outside it, else inconclusive.
+# Claims 2 to 4 are about augmentation as a regulariser: where such a claim is not reproduced or
+# inconclusive (with an interval) and most of the no-augmentation runs were still improving at their last validations (their chosen
+# step in the last tenth), the verdict is "not testable at this budget" instead, with that count.
+EQUIVALENCE = 0.02
+PAPER_CLAIMS = {
+    "1: improved - gqcnn2, image": ("higher", 0.967 - 0.922),
+    "1: improved - gqcnn2, pose": ("same", 0.882 - 0.889),
+    "1: improved - gqcnn2, object": ("same", 0.867 - 0.859),
+    "2: all - none, image": ("lower", 0.958 - 0.967),
+    "2: all - none, pose": ("higher", 0.897 - 0.882),
+    "2: all - none, object": ("higher", 0.880 - 0.867),
+    "3: sym,multz - sym,mult, image": ("higher", 0.9603 - 0.9464),
+    "4: ECE all - none, image": ("lower", None),  # the paper's figure: no numbers, a picture
+    "4: ECE all - none, pose": ("lower", None),
+    "4: ECE all - none, object": ("lower", None),
+}
+
+
+def _interval(d: dict) -> tuple[float, float] | None:
+    from scipy.stats import t
+
+    if d["se"] is None or d["dof"] is None:
+        return None
+    half = float(t.ppf(0.975, max(d["dof"], 1.0))) * d["se"]
+    return d["difference"] - half, d["difference"] + half
+
+
+def _verdicts(differences: dict, tables: dict) -> dict:
+    """Every claim-1-to-4 difference present: the paper's figure, ours with its 95% interval,
+    and the verdict by the rules above."""
+    none_runs = [row for row in tables.get("2", []) if row["aug"] == "none"]
+    late = sum(step >= 0.9 * row["steps"] for row in none_runs for step in row["chosen_step"])
+    total = sum(len(row["chosen_step"]) for row in none_runs)
+    out = {}
+    for key, (kind, paper) in PAPER_CLAIMS.items():
+        if key not in differences:
+            continue
+        d = differences[key]
+        interval = _interval(d)
+        if interval is None:
+            verdict = "inconclusive (one seed)"
+        elif kind == "same":
+            verdict = ("reproduced" if -EQUIVALENCE < interval[0] and interval[1] < EQUIVALENCE
+                       else "not reproduced" if interval[0] >= EQUIVALENCE
+                       or interval[1] <= -EQUIVALENCE else "inconclusive")
+        else:
+            sign = 1 if kind == "higher" else -1
+            low, high = sorted((sign * interval[0], sign * interval[1]))
+            verdict = ("reproduced" if low > 0 else "not reproduced" if high < 0
+                       else "inconclusive")
+        if verdict in ("not reproduced", "inconclusive") and key[0] in "234" and late > total / 2:
+            verdict = (f"not testable at this budget ({late} of {total} no-augmentation runs "
+                       "chose a step in their last tenth: still learning)")
+        out[key] = {"claim": kind, "paper": paper, "ours": d["difference"],
+                    "interval": list(interval) if interval else None, "verdict": verdict}
+    return out
 
 
 def _find(rows: list[dict], **match) -> dict | None:
@@ -87,6 +156,10 @@ def _differences(tables: dict) -> dict:
         a, b = _find(t, aug="all", split=split), _find(t, aug="none", split=split)
         if a and b:
             out[f"2: all - none, {split}"] = _difference(a, b)
+    for split in ("image", "pose", "object"):  # 4: calibration, the same runs as claim 2
+        a, b = _find(t, aug="all", split=split), _find(t, aug="none", split=split)
+        if a and b:
+            out[f"4: ECE all - none, {split}"] = _difference(a, b, "test_ece")
     t = tables.get("3", [])
     a, b = _find(t, aug="sym,multz"), _find(t, aug="sym,mult")
     if a and b:
@@ -204,6 +277,7 @@ def write_report(study: Study, cells, models, main_spec, complete: list | None =
         tables.setdefault(cell.claim, []).append(_cell_row(study, cell))
     runs = list(dict.fromkeys([r.name for c in cells for r in c.runs] + list(also_runs)))
     planning = _planning(study, models)
+    differences = _differences(tables)
     policy = study.budget.plan_policy
     success = [p["policies"][policy]["success_rate"] for p in planning]
     report = {
@@ -214,7 +288,8 @@ def write_report(study: Study, cells, models, main_spec, complete: list | None =
                      for name in _built(study)},
         "meshes": {k: _result(study, f"meshes-{k}") for k in ("heldout", "train")},
         "steps_per_run": tables and next(iter(tables.values()))[0]["steps"],
-        "tables": tables, "paper": PAPER, "differences": _differences(tables),
+        "tables": tables, "paper": PAPER, "differences": differences,
+        "verdicts": _verdicts(differences, tables),
         "calibration": _calibration(study, runs), "planning": planning,
         "planner": _planner(study, cells),
         "still_learning": _still_learning(study, runs),

@@ -198,3 +198,35 @@ def test_claims_6_to_8_run_one_seed_only_where_the_first_seed_shows_a_large_effe
     done(f"gqcnn2-none-pose-{main}-s0", 0.60)
     done(f"gqcnn2-none-pose-{main}-s1", 0.80)
     assert decide_seeds(study)["7"] == decisions["7"]
+
+
+def test_verdicts_follow_their_fixed_rules_on_known_differences(monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
+    from study_report import _differences, _verdicts
+
+    def row(accuracy, sd=0.005, ece=0.05, chosen=(400, 400, 400), **keys):
+        n = len(chosen) if sd is not None else 1
+        return dict(keys, test_accuracy={"mean": accuracy, "sd": sd, "n": n},
+                    test_ece={"mean": ece, "sd": sd, "n": n}, chosen_step=list(chosen)[:n],
+                    steps=444)
+
+    tables = {
+        "1": [row(0.80, arch="improved", split="image"), row(0.76, arch="gqcnn2", split="image"),
+              row(0.770, sd=0.003, arch="improved", split="pose"),
+              row(0.765, sd=0.003, arch="gqcnn2", split="pose"),
+              row(0.80, arch="improved", split="object"), row(0.75, arch="gqcnn2", split="object")],
+        "2": [row(0.79, aug="none", split="image", chosen=(444, 440, 300)),
+              row(0.77, aug="all", split="image", ece=0.03),
+              row(0.77, aug="none", split="pose", chosen=(444, 444, 420)),
+              row(0.76, aug="all", split="pose")],
+        "3": [row(0.78, sd=None, aug="sym,multz"), row(0.77, sd=None, aug="sym,mult")],
+    }
+    got = {k: v["verdict"] for k, v in _verdicts(_differences(tables), tables).items()}
+    assert got["1: improved - gqcnn2, image"] == "reproduced"  # +4 points, interval above 0
+    assert got["1: improved - gqcnn2, pose"] == "reproduced"  # +0.5, interval inside +-2
+    assert got["1: improved - gqcnn2, object"] == "not reproduced"  # +5, outside +-2
+    assert got["2: all - none, image"] == "reproduced"  # -2, the paper's "costs a little"
+    # -1 where the paper has +1.5, while 5 of the 6 no-augmentation runs were still learning
+    assert got["2: all - none, pose"].startswith("not testable at this budget (5 of 6")
+    assert got["3: sym,multz - sym,mult, image"] == "inconclusive (one seed)"
+    assert got["4: ECE all - none, image"] == "reproduced"  # 0.03 against 0.05
