@@ -227,10 +227,14 @@ ADAPTIVE = ("6", "7", "8")
 SMALL_EFFECT = 0.02
 
 
-def one_seed_claims(study: Study) -> frozenset[str]:
+def seed_decisions(study: Study) -> dict:
+    """WORK/seeds.json: the decisions of decide_seeds made so far, by claim."""
     path = study.work / "seeds.json"
-    decisions = json.loads(path.read_text()) if path.is_file() else {}
-    return frozenset(c for c, d in decisions.items() if d["seeds"] == 1)
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def one_seed_claims(study: Study) -> frozenset[str]:
+    return frozenset(c for c, d in seed_decisions(study).items() if d["seeds"] == 1)
 
 
 def _test_accuracy(study: Study, run: RunSpec) -> float | None:
@@ -263,8 +267,7 @@ def decide_seeds(study: Study) -> dict:
     """Decide, once, each of ADAPTIVE's claims whose first-seed effect can be judged (above)."""
     from datagen.atomic import write_json_atomic
 
-    path = study.work / "seeds.json"
-    decisions = json.loads(path.read_text()) if path.is_file() else {}
+    decisions = seed_decisions(study)
     pooled = pooled_seed_sd(study)
     for claim in ADAPTIVE:
         effect = first_seed_effect(study, claim) if claim in study.claims else None
@@ -274,7 +277,7 @@ def decide_seeds(study: Study) -> dict:
         decisions[claim] = {"effect": effect, "seed_sd": pooled[0], "seed_sd_dof": pooled[1],
                             "threshold": float(threshold),
                             "seeds": 1 if abs(effect) >= threshold else len(study.budget.seeds)}
-        write_json_atomic(path, decisions)
+        write_json_atomic(study.work / "seeds.json", decisions)
         if study.ledger:
             record_in_ledger(study, None)
     return decisions
@@ -528,8 +531,7 @@ def print_plan(study: Study, steps: list[Step], show_done: bool = True) -> None:
           f"{n_steps * study.budget.batch / (0.8 * rows):.1f} epochs of the main dataset's "
           f"training side ({rows} rows{'' if rows in study.measured['rows'].values() else ', estimated'}); "
           f"{trials} plan eval trials per held-out object")
-    path = study.work / "seeds.json"
-    decisions = json.loads(path.read_text()) if path.is_file() else {}
+    decisions = seed_decisions(study)
     for claim in (c for c in ADAPTIVE if c in study.claims and len(study.budget.seeds) > 1):
         if claim in decisions:
             d = decisions[claim]
