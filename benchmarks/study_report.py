@@ -80,8 +80,9 @@ def _difference(a: dict, b: dict, metric: str = "test_accuracy") -> dict:
 # when it lies on the other side, else inconclusive; a "same" claim is reproduced when the
 # interval lies within +-EQUIVALENCE, not reproduced when it lies outside it, else inconclusive.
 # Claims 2 to 4 are about augmentation as a regulariser: where such a claim is not reproduced or
-# inconclusive (with an interval) and most of the no-augmentation runs were still improving at their last validations (their chosen
-# step in the last tenth), the verdict is "not testable at this budget" instead, with that count.
+# inconclusive (with an interval) and most of the no-augmentation runs were still improving at
+# their last validations (their chosen step in the last tenth), the verdict is "not testable at
+# this budget" instead, with that count.
 EQUIVALENCE = 0.02
 PAPER_CLAIMS = {
     "1: improved - gqcnn2, image": ("higher", 0.967 - 0.922),
@@ -254,10 +255,12 @@ def _still_learning(study: Study, runs: list) -> dict:
 def _seed_decisions(study: Study) -> dict:
     """Claims 6 to 8: their first seed's effect, the threshold, and the seeds run (study.py's
     decide_seeds)."""
-    for folder in (study.work, study.ledger):
-        if folder and (folder / "seeds.json").is_file():
-            return json.loads((folder / "seeds.json").read_text())
-    return {}
+    from study import seed_decisions
+
+    held = seed_decisions(study)
+    if not held and study.ledger and (study.ledger / "seeds.json").is_file():
+        return json.loads((study.ledger / "seeds.json").read_text())  # a partial report
+    return held
 
 
 def _rank_correlation(x: list[float], y: list[float]) -> float | None:

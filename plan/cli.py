@@ -91,7 +91,8 @@ def _grasp(args: argparse.Namespace) -> int:
     model = load_planning_model(args.model, args.device)
     depth = inpaint(depth, config.inpaint_rescale)
     inference = POLICIES[config.policy].inference(config)
-    plan = plan_grasp(depth, intr, model.scorer(depth, intr, config.batch_size, inference, config.views),
+    score = model.scorer(depth, intr, config.batch_size, inference, config.views)
+    plan = plan_grasp(depth, intr, score,
                       config, model.max_width, np.random.default_rng(config.seed), segmask,
                       gripper=model.build.gripper,
                       clearance=model.build.grasps.table_clearance)
