@@ -22,10 +22,11 @@ from datagen.pipeline import object_datapoints
 from datagen.schema import FIELDS
 from datagen.shards import file_sha256, read_manifest
 
-pytestmark = pytest.mark.skipif(
+# processes compared with processes on one machine: .ci/run's second pass leaves these out
+pytestmark = [pytest.mark.orchestration, pytest.mark.skipif(
     importlib.util.find_spec("ray") is None,
     reason="Ray is not installed (pip install 'graspforge[ray]')",
-)
+)]
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = {"render": {"images_per_pose": 3}, "grasps": {"target_num_grasps": 25},

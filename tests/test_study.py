@@ -35,6 +35,7 @@ def finished(tmp_path_factory) -> Path:
     return work
 
 
+@pytest.mark.orchestration
 def test_the_study_runs_every_step_and_writes_its_json(finished):
     report = json.loads((finished / "study.json").read_text())
     steps = {p.stem for p in (finished / "steps").glob("*.json")}
@@ -72,6 +73,7 @@ def test_the_study_runs_every_step_and_writes_its_json(finished):
     assert "0 left" in status and "estimated compute left: 0.00 h" in status
 
 
+@pytest.mark.orchestration
 def test_a_killed_and_resumed_study_writes_the_same_json(finished, tmp_path):
     work = tmp_path / "work"
     process = subprocess.Popen([*STUDY, "--work", str(work)], env=ENV, cwd=REPO,
@@ -90,6 +92,7 @@ def test_a_killed_and_resumed_study_writes_the_same_json(finished, tmp_path):
             == json.loads((finished / "study.json").read_text()))
 
 
+@pytest.mark.orchestration
 def test_a_study_goes_on_from_its_ledger_on_an_empty_work_folder(finished, tmp_path):
     ledger = tmp_path / "ledger"
     shutil.copytree(finished.parent / "ledger", ledger)

@@ -32,6 +32,8 @@ from train.normalisation import compute_normalisation, load_normalisation, netwo
 from train.split import load_split, split_rows
 from train_fixtures import make_rows, one_torch_thread, write_shards
 
+# processes compared with processes on one machine: .ci/run's second pass leaves these out
+pytestmark = pytest.mark.orchestration
 REPO = Path(__file__).resolve().parents[1]
 WORLD = 2
 
