@@ -53,6 +53,8 @@ from plan.config import load_eval_config  # noqa: E402
 from plan.evaluate import (EvalError, _policy_key, grasp_outcomes, load_heldout,  # noqa: E402
                            object_mask, refuse_training_meshes, trial_scene)
 from plan.grasps import SurfaceCheck, sample_image_grasps, surface_depth  # noqa: E402
+from plan.rerank import (INPUTS, RerankError, Reranker, checkpoint_digest,  # noqa: E402
+                         fit_logistic, image_cues, model_runs, rerank_inputs)
 from train.metrics import roc_auc  # noqa: E402
 
 TOP_K = (10, 50, 250)
@@ -75,20 +77,8 @@ def collides_with(scene, obj, grasps, collision_free: np.ndarray) -> np.ndarray:
 
 
 def image_features(scene, centers: np.ndarray, angles: np.ndarray) -> dict[str, np.ndarray]:
-    """What the image alone says of each grasp's place on the object: the distance of its centre
-    from the centroid of the object's pixels over the square root of their count (0 at the
-    centre, about 0.5 at the rim of a round object), and |cos| of the angle between its jaw axis
-    and the pixels' major axis (0: the jaws close across the object's long side)."""
-    mask = object_mask(scene)
-    rows, cols = np.nonzero(mask)
-    if len(rows) < 2:
-        return {"centroid_distance": np.full(len(centers), np.nan),
-                "axis_alignment": np.full(len(centers), np.nan)}
-    centroid = np.array([rows.mean(), cols.mean()])
-    _, vectors = np.linalg.eigh(np.cov(np.stack([rows, cols])))
-    jaw = np.stack([np.sin(angles), np.cos(angles)], 1)  # (row, col), as the sampler's angles
-    return {"centroid_distance": np.linalg.norm(centers - centroid, axis=1) / np.sqrt(len(rows)),
-            "axis_alignment": np.abs(jaw @ vectors[:, -1])}
+    """plan/rerank.py `image_cues` on the scene's rendered object mask."""
+    return image_cues(object_mask(scene), centers, angles)
 
 
 def candidate_table(trial: int, objects, models, config, num_candidates: int,
@@ -128,13 +118,16 @@ def candidate_table(trial: int, objects, models, config, num_candidates: int,
 
 
 def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidates: int,
-               num_samples: int, progress: bool = True) -> list[dict]:
-    """Every trial's table, computing the missing ones into out/trials/."""
+               num_samples: int, progress: bool = True,
+               training_meshes: bool = False) -> list[dict]:
+    """Every trial's table, computing the missing ones into out/trials/. `training_meshes`
+    lets the meshes be the models' training objects (to fit a reranker on)."""
     from tqdm import tqdm
 
-    objects, _ = load_heldout(meshes, models[0])
+    objects, _ = load_heldout(meshes, models[0], training_meshes)
     for model in models[1:]:
-        refuse_training_meshes(meshes, model)
+        if not training_meshes:
+            refuse_training_meshes(meshes, model)
         # the scenes are drawn with the first model's camera settings (one image a trial, so
         # images_per_pose plays no part)
         if replace(model.build.render, images_per_pose=1) != replace(models[0].build.render,
@@ -235,21 +228,11 @@ def _by_feature(tables, success_of, key: str, edges) -> list[dict]:
 
 def _rerank_inputs(t, scorer, k: int) -> np.ndarray:
     """(n, 6): the score's logit, the image features, the depth offset (cm), the free-space
-    check, and 1: what a second-stage ranker may use."""
-    score = np.clip(scorer(t)[:k], 1e-4, 1 - 1e-4)
-    return np.stack([np.log(score / (1 - score)), t["centroid_distance"][:k],
-                     t["axis_alignment"][:k], 100 * t["depth_offset"][:k],
-                     t["clear"][:k].astype(float), np.ones(len(score))], 1)
-
-
-def _fit_logistic(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    from scipy.optimize import minimize
-
-    def loss(w):
-        z = x @ w
-        return np.mean(np.logaddexp(0, z) - y * z) + 1e-3 * float(w[:-1] @ w[:-1])
-
-    return minimize(loss, np.zeros(x.shape[1]), method="L-BFGS-B").x
+    check, and 1: what the half-and-half measurement's ranker may use (plan/rerank.py
+    rerank_inputs with the check inserted before the bias)."""
+    x = rerank_inputs(scorer(t)[:k], t["centroid_distance"][:k], t["axis_alignment"][:k],
+                      t["depth_offset"][:k])
+    return np.insert(x, x.shape[1] - 1, t["clear"][:k].astype(float), axis=1)
 
 
 def rerank(tables, scorer, success_of, k: int = RERANK_K) -> dict:
@@ -263,7 +246,7 @@ def rerank(tables, scorer, success_of, k: int = RERANK_K) -> dict:
         return {}
     pairs, weights = [], []
     for fit_on, rank_on in ((halves[0], halves[1]), (halves[1], halves[0])):
-        w = _fit_logistic(np.concatenate([_rerank_inputs(t, scorer, k) for t in fit_on]),
+        w = fit_logistic(np.concatenate([_rerank_inputs(t, scorer, k) for t in fit_on]),
                           np.concatenate([success_of(t)[:k] for t in fit_on]).astype(float))
         weights.append(w.tolist())
         pairs += [(bool(success_of(t)[:k][int(np.argmax(scorer(t)[:k]))]),
@@ -275,6 +258,26 @@ def rerank(tables, scorer, success_of, k: int = RERANK_K) -> dict:
             "lost": int((alone & ~reranked).sum()), "weights": weights,
             "inputs": ["logit(score)", "centroid_distance", "axis_alignment",
                        "depth_offset_cm", "clear", "bias"]}
+
+
+def fit_rerank(tables, threshold: float, model_index: int = 0) -> tuple[np.ndarray, dict]:
+    """The planner's reranker (plan/rerank.py, `plan.rerank`) for the model `model_index` of
+    the tables: a logistic regression of success on rerank_inputs over every candidate that
+    passes the free-space check (the planner's default puts the check before the score, so the
+    reranker only ever sees such grasps). Returns the weights and what they were fitted on."""
+    rows = [(rerank_inputs(t["scores"][model_index], t["centroid_distance"],
+                           t["axis_alignment"], t["depth_offset"]),
+             t["collision_free"] & (t["robust_quality"] > threshold), t["clear"]) for t in tables
+            if len(t["clear"]) and np.isfinite(t["centroid_distance"]).all()]
+    if not rows:
+        raise RerankError("--fit-rerank: no trial has candidates on an object; give more trials.")
+    x = np.concatenate([r[0][r[2]] for r in rows])
+    y = np.concatenate([r[1][r[2]] for r in rows]).astype(float)
+    if not 0 < y.sum() < len(y):
+        raise RerankError(f"--fit-rerank: the {len(y)} candidates that pass the free-space check "
+                          "all succeed or all fail; give more trials.")
+    return fit_logistic(x, y), {"trials": len(rows), "candidates": int(len(y)),
+                                "success_rate": float(y.mean()), "threshold": threshold}
 
 
 def report(tables: list[dict], names: list[str], threshold: float) -> dict:
@@ -453,6 +456,13 @@ def main(argv: list[str] | None = None) -> int:
                              "config's quality_samples, 100: plan eval's judge)")
     parser.add_argument("--config", help="YAML of plan eval keys (plan/config.py EvalConfig)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--training-meshes", action="store_true",
+                        help="allow meshes the models were trained on (to fit --fit-rerank on "
+                             "training objects: a reranker fitted on held-out ones is no "
+                             "measure of them)")
+    parser.add_argument("--fit-rerank", metavar="FILE",
+                        help="write the planner's second stage (plan.rerank) for the first "
+                             "--model, fitted on these trials' candidates, to FILE (JSON)")
     args = parser.parse_args(argv)
     if args.trials < 1 or args.candidates < 1:
         parser.error("--trials and --candidates take a whole number of at least 1.")
@@ -465,8 +475,21 @@ def main(argv: list[str] | None = None) -> int:
                          " give models trained at one threshold.")
         out = Path(args.out)
         tables = run_tables(models, args.meshes, args.trials, out, config, args.candidates,
-                            args.samples or config.quality_samples)
-    except (ConfigError, DatasetError, EvalError, FileNotFoundError) as exc:
+                            args.samples or config.quality_samples,
+                            training_meshes=args.training_meshes)
+        if args.fit_rerank:
+            weights, fitted = fit_rerank(tables, models[0].label_threshold)
+            reranker = Reranker(weights, checkpoint_digest(model_runs(models[0])),
+                                str(models[0].run))
+            path = Path(args.fit_rerank)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps({**reranker.to_dict(), "meshes": str(args.meshes),
+                                        **fitted}, indent=2))
+            print(f"rerank weights for {models[0].run} on {fitted['candidates']} candidates of "
+                  f"{fitted['trials']} trials ({100 * fitted['success_rate']:.1f}% succeed): "
+                  + ", ".join(f"{name} {w:+.3f}" for name, w in zip(INPUTS, weights))
+                  + f"; wrote {path}")
+    except (ConfigError, DatasetError, EvalError, RerankError, FileNotFoundError) as exc:
         print(f"plan_candidates: {exc}", file=sys.stderr)
         return 2
     rep = report(tables, [str(m.run) for m in models], models[0].label_threshold)

@@ -17,6 +17,9 @@ from train.config import DEVICES
 
 FREE_SPACE_HELP = ("score 0, without the network, a grasp whose gripper meets a surface the "
                    "depth image shows (the config's free_space; docs/planning.md)")
+RERANK_HELP = ("JSON of second-stage weights for this model (benchmarks/plan_candidates.py "
+               "--fit-rerank): score the network's logit with the grasp's place on the object "
+               "(the config's plan.rerank; docs/planning.md)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -36,6 +39,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int)
     g.add_argument("--free-space", dest="free_space", action=argparse.BooleanOptionalAction,
                    help=FREE_SPACE_HELP)
+    g.add_argument("--rerank", help=RERANK_HELP)
     g.add_argument("--out", help="PNG to draw the grasp on the depth image")
     g.add_argument("--json", action="store_true", help="print the grasp as JSON")
     g.add_argument("--device", choices=DEVICES, default="auto",
@@ -64,6 +68,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="perturbations per robust quality of a planned grasp (default 100)")
     e.add_argument("--free-space", dest="free_space", action=argparse.BooleanOptionalAction,
                    help=FREE_SPACE_HELP)
+    e.add_argument("--rerank", help=RERANK_HELP)
     e.add_argument("--json", action="store_true", help="print the report as JSON")
     e.add_argument("--device", choices=DEVICES, default="auto",
                    help="auto (cuda if available, as train) | cpu | cuda")
@@ -77,10 +82,11 @@ def _grasp(args: argparse.Namespace) -> int:
     from plan.images import inpaint, read_depth, read_intrinsics, read_segmask
     from plan.model import load_planning_model
     from plan.policy import plan_grasp
+    from plan.rerank import rerank_score
 
     if args.out and Path(args.out).is_dir():
         raise InputError(f"--out {args.out}: is a folder; give the path of a PNG file to write.")
-    overrides = {k: getattr(args, k) for k in ("policy", "seed", "free_space")
+    overrides = {k: getattr(args, k) for k in ("policy", "seed", "free_space", "rerank")
                  if getattr(args, k) is not None}
     config = load_plan_config(args.config, overrides)
     depth = read_depth(args.depth)
@@ -91,7 +97,8 @@ def _grasp(args: argparse.Namespace) -> int:
     model = load_planning_model(args.model, args.device)
     depth = inpaint(depth, config.inpaint_rescale)
     inference = POLICIES[config.policy].inference(config)
-    score = model.scorer(depth, intr, config.batch_size, inference, config.views)
+    score = rerank_score(model.scorer(depth, intr, config.batch_size, inference, config.views),
+                         config.rerank, model, depth, segmask, config.sampler.depth_window)
     plan = plan_grasp(depth, intr, score,
                       config, model.max_width, np.random.default_rng(config.seed), segmask,
                       gripper=model.build.gripper,
@@ -181,8 +188,8 @@ def _eval(args: argparse.Namespace) -> int:
     check_value("--trials", args.trials, integer_at_least(1))
     overrides = {k: getattr(args, k) for k in ("seed", "quality_samples")
                  if getattr(args, k) is not None}
-    if args.free_space is not None:
-        overrides["plan"] = {"free_space": args.free_space}
+    overrides["plan"] = {k: getattr(args, k) for k in ("free_space", "rerank")
+                         if getattr(args, k) is not None}
     config = load_eval_config(args.config, overrides)
     policies = parse_policies(args.policy)
     model = load_planning_model(args.model, args.device)
@@ -208,10 +215,11 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from plan.evaluate import EvalError
     from plan.policy import NoGraspFound
+    from plan.rerank import RerankError
 
     try:
         return {"grasp": _grasp, "scene": _scene, "eval": _eval}[args.command](args)
-    except (InputError, ConfigError, DatasetError, EvalError, NoGraspFound) as exc:
+    except (InputError, ConfigError, DatasetError, EvalError, NoGraspFound, RerankError) as exc:
         # Only the project's own errors carry a sentence for the user; anything else is a bug
         # and keeps its traceback.
         print(f"plan {args.command}: {exc}", file=sys.stderr)

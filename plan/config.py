@@ -68,6 +68,10 @@ class PlanConfig:
     # 1: score each grasp's crop; 2: the mean over it and its 180-degree turn (the same grasp,
     # jaws swapped); 4: also its two mirror images (plan/model.py symmetric_views)
     views: int = 1
+    # a rerank file (benchmarks/plan_candidates.py --fit-rerank): the policy's score becomes a
+    # logistic regression of success on the network's logit and the grasp's place on the object
+    # (plan/rerank.py), fitted for one network on training objects' judged candidates
+    rerank: str = ""  # "" : none
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -88,9 +92,10 @@ class EvalConfig:
 
 
 # The flags of `plan grasp` and of `plan eval` that set each key, named beside it in errors.
-GRASP_FLAGS = {"policy": "--policy", "seed": "--seed", "free_space": "--free-space"}
+GRASP_FLAGS = {"policy": "--policy", "seed": "--seed", "free_space": "--free-space",
+               "rerank": "--rerank"}
 EVAL_FLAGS = {"seed": "--seed", "quality_samples": "--quality-samples",
-              "plan.free_space": "--free-space"}
+              "plan.free_space": "--free-space", "plan.rerank": "--rerank"}
 
 _SHARE: Rule = (lambda v: 0 < v <= 1, "a number in (0, 1]")
 # Every range and enum of a plan config, by key (datagen.config's grammar and rule makers).

@@ -34,6 +34,7 @@ from plan.config import EvalConfig
 from plan.grasps import ImageGrasps, lift_grasps, sample_image_grasps
 from plan.model import PlanningModel
 from plan.policy import POLICIES, NoGraspFound, plan_grasp
+from plan.rerank import rerank_score
 
 TRIALS_NAME = "trials.jsonl"
 ORACLE = "oracle"  # plan eval only: the candidate of best analytic robust quality
@@ -95,12 +96,19 @@ def refuse_training_meshes(meshes: str | Path, model: PlanningModel) -> list[Pat
     return paths
 
 
-def load_heldout(meshes: str | Path, model: PlanningModel) -> tuple[list[HeldOutObject], list]:
+def load_heldout(meshes: str | Path, model: PlanningModel,
+                 training_meshes: bool = False) -> tuple[list[HeldOutObject], list]:
     """The usable objects of a mesh folder, ingested with the training dataset's settings, and
     [(name, reason)] for the skipped ones. Raises EvalError if any mesh is an object of the
-    model's training split."""
+    model's training split, unless `training_meshes` (a measurement on training objects, such
+    as fitting a reranker: benchmarks/plan_candidates.py --training-meshes)."""
     build = model.build
-    paths = refuse_training_meshes(meshes, model)
+    if training_meshes:
+        paths = list_meshes(meshes)
+        if not paths:
+            raise EvalError(f"--meshes {meshes}: no mesh files (.obj .stl .ply .off .glb) in it.")
+    else:
+        paths = refuse_training_meshes(meshes, model)
     objects, skipped = [], []
     for path in paths:
         try:
@@ -215,9 +223,12 @@ def run_trial(trial: int, policies: list[str], objects: list[HeldOutObject],
             else:
                 policy, count = planner_policy(name)
                 inference = POLICIES[policy].inference(config.plan)
-                plan = plan_grasp(scene.depth, scene.intr,
-                                  model.scorer(scene.depth, scene.intr, config.plan.batch_size,
-                                               inference, config.plan.views),
+                score = rerank_score(model.scorer(scene.depth, scene.intr,
+                                                  config.plan.batch_size, inference,
+                                                  config.plan.views),
+                                     config.plan.rerank, model, scene.depth, segmask,
+                                     config.plan.sampler.depth_window)
+                plan = plan_grasp(scene.depth, scene.intr, score,
                                   config.plan, model.max_width, plan_rng, segmask,
                                   policy=policy, num_candidates=count,
                                   gripper=model.build.gripper,

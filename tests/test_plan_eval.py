@@ -167,6 +167,9 @@ def test_plan_eval_refuses_training_objects(meshes):
 
     with pytest.raises(EvalError, match="can.stl is an object of the model's training split"):
         load_heldout(meshes, Model())
+    # a measurement on training objects asks for them (plan_candidates.py --training-meshes)
+    objects, _ = load_heldout(meshes, Model(), training_meshes=True)
+    assert sorted(o.name for o in objects) == ["box", "can"]
 
 
 def test_policy_names_and_wilson():
@@ -417,6 +420,48 @@ def test_candidate_report_on_known_tables():
     assert m["auc_success"] == pytest.approx(0.5)
     assert m["mean_within_trial_auc"] == pytest.approx(0.5)  # trial 1: 0, trial 2: 1
     assert rep["candidate_success_rate"] == pytest.approx(2 / 5)
+
+
+def test_a_fitted_reranker_picks_rank50s_grasp_by_its_weights(run, meshes, scene, tmp_path,
+                                                               capsys):
+    """plan_candidates.py --fit-rerank writes the planner's second stage for the model; `plan
+    eval --rerank` then picks, of rank50's candidates, the one its weights put first (the
+    candidate tables' scores and cues, recomputed by hand); another network refuses the file."""
+    from plan.rerank import INPUTS, rerank_inputs
+
+    candidates = _candidates_module()
+    config = tmp_path / "mask.yaml"
+    config.write_text("segmask: true\n")  # the planner's mask is then the tables' mask
+    out, rerank = tmp_path / "cands", tmp_path / "rerank.json"
+    assert candidates.main(["--model", str(run), "--meshes", str(meshes), "--trials", "4",
+                            "--out", str(out), "--candidates", "70", "--samples", "10",
+                            "--config", str(config), "--fit-rerank", str(rerank)]) == 0
+    assert "rerank weights" in capsys.readouterr().out
+    fitted = json.loads(rerank.read_text())
+    assert fitted["inputs"] == list(INPUTS) and fitted["candidates"] > 0
+    weights = np.array(fitted["weights"])
+    evaluated = tmp_path / "eval"
+    assert plan_main(["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "4",
+                      "--policy", "rank50", "--out", str(evaluated), "--quality-samples", "10",
+                      "--no-free-space", "--rerank", str(rerank), "--config", str(config)]) == 0
+    for line in (evaluated / "trials.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        with np.load(out / "trials" / f"{r['trial']:05d}.npz") as t:
+            x = rerank_inputs(t["scores"][0][:50], t["centroid_distance"][:50],
+                              t["axis_alignment"][:50], t["depth_offset"][:50])
+            best = int(np.argmax(x @ weights))
+            np.testing.assert_allclose(t["centers"][best], r["center"])
+            assert r["predicted"] == pytest.approx(1 / (1 + np.exp(-x[best] @ weights)), rel=1e-4)
+    capsys.readouterr()
+    other = tmp_path / "other"
+    other.mkdir()
+    for name in ("config.json", "normalisation.json", "split.json"):
+        (other / name).write_bytes((run / name).read_bytes())
+    (other / "best.pt").write_bytes((run / "best.pt").read_bytes() + b"\0")  # another network
+    assert plan_main(["grasp", "--model", str(other), "--depth", str(scene / "depth.npy"),
+                      "--intr", str(scene / "camera.intr"), "--rerank", str(rerank)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "--model" in err and "fit one for this model" in err
 
 
 def test_free_space_flag_sets_and_overrides_the_configs_key(run, scene, meshes, tmp_path,

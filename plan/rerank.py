@@ -1,0 +1,201 @@
+"""A second stage behind the network: the score's logit and what the image says of a grasp's place
+on the object, combined by a logistic regression fitted on the judged candidates of training
+objects (`benchmarks/plan_candidates.py --fit-rerank`).
+
+Every candidate of every image scored by the network and judged by the physics showed that the
+image holds cues the networks do not use (docs/planning.md, "Where the picks go wrong"): grasps
+near the centroid of the object's pixels hold far more often than grasps at its rim, and jaws
+that close across the object's major axis more often than along it. `plan.rerank: FILE` makes
+the policy's score P(success | logit, cues) with the weights of FILE; every policy that scores
+(rank, cem, fast) then optimises it instead of the network's probability.
+
+The object's pixels are the segmentation mask when one is given, else the pixels nearer the
+camera than the table plane fitted to the depth image (`table_mask`), so no camera pose is
+needed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from datagen.image_grasps import ImageGrasps, surface_depth
+
+INPUTS = ("logit", "centroid_distance", "axis_alignment", "depth_offset_cm", "bias")
+ABOVE_TABLE = 3e-3  # m: a pixel nearer than the fitted table plane by more is the object's
+LOGIT_CLIP = 1e-4  # probabilities are clipped to [this, 1 - this] before the logit
+
+
+class RerankError(ValueError):
+    """A rerank file that cannot serve the model it is given with."""
+
+
+def table_mask(depth: np.ndarray, above: float = ABOVE_TABLE, iterations: int = 4) -> np.ndarray:
+    """bool (H, W): the pixels nearer the camera than the dominant plane of the depth image by
+    more than `above` metres. A plane's inverse depth is affine in the pixel coordinates, so the
+    plane is a least-squares fit of 1/depth = a row + b col + c: first to the farther half of
+    the pixels (the table lies behind the object), then refitted `iterations` times to the pixels
+    within `above` of the last fit. Deterministic; works for any camera tilt at which the table
+    fills most of the image."""
+    height, width = depth.shape
+    step = max(1, min(height, width) // 150)  # about 150 x 150 pixels take part in the fit
+    rows, cols = np.mgrid[0:height:step, 0:width:step]
+    z = depth[::step, ::step]
+    valid = np.isfinite(z) & (z > 0)
+    rows, cols, z = rows[valid].astype(float), cols[valid].astype(float), z[valid]
+    design = np.stack([rows, cols, np.ones_like(rows)], 1)
+    keep = z >= np.median(z)
+    coef = np.zeros(3)
+    for _ in range(iterations + 1):
+        if keep.sum() < 3:
+            break
+        coef = np.linalg.lstsq(design[keep], 1.0 / z[keep], rcond=None)[0]
+        keep = np.abs(z - 1.0 / (design @ coef)) < above
+    all_rows, all_cols = np.mgrid[0:height, 0:width]
+    inverse = coef[0] * all_rows + coef[1] * all_cols + coef[2]
+    plane = np.where(inverse > 0, 1.0 / np.maximum(inverse, 1e-12), np.inf)
+    return np.isfinite(depth) & (depth > 0) & (depth < plane - above)
+
+
+def image_cues(mask: np.ndarray, centers: np.ndarray, angles: np.ndarray) -> dict[str, np.ndarray]:
+    """What the image alone says of each grasp's place on the object (mask: bool (H, W), its
+    pixels): the distance of its centre from the centroid of the pixels over the square root of
+    their count (0 at the centre, about 0.5 at the rim of a round object), and |cos| of the angle
+    between its jaw axis and the pixels' major axis (0: the jaws close across the object's long
+    side). NaN where the mask has fewer than 2 pixels."""
+    rows, cols = np.nonzero(mask)
+    if len(rows) < 2:
+        return {"centroid_distance": np.full(len(centers), np.nan),
+                "axis_alignment": np.full(len(centers), np.nan)}
+    centroid = np.array([rows.mean(), cols.mean()])
+    _, vectors = np.linalg.eigh(np.cov(np.stack([rows, cols])))
+    jaw = np.stack([np.sin(angles), np.cos(angles)], 1)  # (row, col), as the sampler's angles
+    return {"centroid_distance": np.linalg.norm(centers - centroid, axis=1) / np.sqrt(len(rows)),
+            "axis_alignment": np.abs(jaw @ vectors[:, -1])}
+
+
+def rerank_inputs(score: np.ndarray, centroid_distance: np.ndarray,
+                  axis_alignment: np.ndarray, depth_offset: np.ndarray) -> np.ndarray:
+    """(n, len(INPUTS)): the score's logit, the two cues, the depth offset below the surface in
+    cm, and 1. A cue that is NaN (no object pixels) is taken as 0."""
+    p = np.clip(np.asarray(score, float), LOGIT_CLIP, 1 - LOGIT_CLIP)
+    return np.nan_to_num(np.stack([np.log(p / (1 - p)), centroid_distance, axis_alignment,
+                                   100 * np.asarray(depth_offset, float), np.ones(len(p))], 1))
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-3) -> np.ndarray:
+    """Weights of a logistic regression of y (0/1) on x (its last column the bias, not
+    penalised), by L-BFGS on the mean log loss + l2 |w|^2."""
+    from scipy.optimize import minimize
+
+    def loss(w):
+        z = x @ w
+        return np.mean(np.logaddexp(0, z) - y * z) + l2 * float(w[:-1] @ w[:-1])
+
+    def grad(w):
+        g = x.T @ (1 / (1 + np.exp(-(x @ w))) - y) / len(y)
+        g[:-1] += 2 * l2 * w[:-1]
+        return g
+
+    return minimize(loss, np.zeros(x.shape[1]), jac=grad, method="L-BFGS-B").x
+
+
+def checkpoint_digest(runs) -> str:
+    """The networks a rerank file's weights belong to: sha256 of a run's best.pt (what
+    `sha256sum best.pt` prints), or for an ensemble's runs, of their digests joined."""
+    digests = [hashlib.sha256((Path(run) / "best.pt").read_bytes()).hexdigest() for run in runs]
+    return digests[0] if len(digests) == 1 else hashlib.sha256(" ".join(digests).encode()).hexdigest()
+
+
+def model_runs(model) -> list[Path]:
+    """The run folders of a PlanningModel, an ensemble's members after the first."""
+    return [Path(model.run), *(Path(m.run) for m in model.members)]
+
+
+@dataclass(frozen=True)
+class Reranker:
+    """The weights of INPUTS (a rerank file's), for the run whose best.pt has `digest`."""
+
+    weights: np.ndarray
+    digest: str
+    run: str
+
+    def logits(self, inputs: np.ndarray) -> np.ndarray:
+        return inputs @ self.weights
+
+    def to_dict(self) -> dict:
+        return {"inputs": list(INPUTS), "weights": [float(w) for w in self.weights],
+                "checkpoint_sha256": self.digest, "run": self.run}
+
+
+@lru_cache(maxsize=8)
+def _read(path: str) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+@lru_cache(maxsize=8)
+def _digest(runs: tuple[str, ...], mtimes: tuple[float, ...]) -> str:
+    return checkpoint_digest(runs)
+
+
+def load_reranker(path: str | Path, runs: list[Path]) -> Reranker:
+    """The rerank file at `path` for the network of the run folders `runs` (`model_runs`);
+    RerankError if it is not one, or was fitted for another network."""
+    try:
+        data = _read(str(path))
+    except FileNotFoundError:
+        raise RerankError(f"plan.rerank {path}: no such file; write one with "
+                          "`python benchmarks/plan_candidates.py --fit-rerank FILE`.") from None
+    except json.JSONDecodeError as exc:
+        raise RerankError(f"plan.rerank {path}: not JSON ({exc}); give a file written by "
+                          "benchmarks/plan_candidates.py --fit-rerank.") from None
+    if tuple(data.get("inputs", ())) != INPUTS or len(data.get("weights", ())) != len(INPUTS):
+        raise RerankError(f"plan.rerank {path}: its inputs are not {', '.join(INPUTS)}; fit it "
+                          "again with this version's benchmarks/plan_candidates.py --fit-rerank.")
+    mtimes = tuple((Path(run) / "best.pt").stat().st_mtime for run in runs)
+    if data.get("checkpoint_sha256") != _digest(tuple(map(str, runs)), mtimes):
+        model = ",".join(map(str, runs))
+        raise RerankError(f"plan.rerank {path}: fitted for the network of {data.get('run')}, not "
+                          f"for --model {model}; fit one for this model (benchmarks/"
+                          "plan_candidates.py --model RUN --fit-rerank FILE).")
+    return Reranker(np.asarray(data["weights"], float), data["checkpoint_sha256"],
+                    str(data.get("run")))
+
+
+class RerankScore:
+    """`score` (the network's P(robust)) turned into the reranker's P(success) on one image:
+    logistic(w . rerank_inputs) with the cues of the object's pixels (`mask`) and the depth
+    offset of each grasp below the surface at its centre (`depth_window` pixels around it)."""
+
+    def __init__(self, score: Callable[[ImageGrasps], np.ndarray], reranker: Reranker,
+                 depth: np.ndarray, mask: np.ndarray, depth_window: int):
+        self.score, self.reranker = score, reranker
+        self.depth, self.mask, self.depth_window = depth, mask, depth_window
+
+    def __call__(self, grasps: ImageGrasps) -> np.ndarray:
+        p = self.score(grasps)
+        if len(grasps) == 0:
+            return np.zeros(0)
+        cues = image_cues(self.mask, grasps.centers, grasps.angles)
+        offset = grasps.depths - surface_depth(self.depth, grasps.centers, self.depth_window)
+        z = self.reranker.logits(rerank_inputs(p, cues["centroid_distance"],
+                                               cues["axis_alignment"], offset))
+        return 1 / (1 + np.exp(-z))
+
+
+def rerank_score(score, path: str, model, depth: np.ndarray, segmask: np.ndarray | None,
+                 depth_window: int):
+    """`score` as the policy should use it: unchanged when `path` (plan.rerank) is "", else behind
+    the rerank file's second stage for the PlanningModel `model`, on the mask given or the one
+    `table_mask` finds."""
+    if not path:
+        return score
+    reranker = load_reranker(path, model_runs(model))
+    mask = segmask.astype(bool) if segmask is not None else table_mask(depth)
+    return RerankScore(score, reranker, depth, mask, depth_window)
