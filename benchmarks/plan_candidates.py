@@ -29,6 +29,17 @@ mean, when several are given):
     python benchmarks/plan_candidates.py --model RUN[,RUN...] --meshes HELDOUT --trials 180 \\
         --out DIR [--candidates 250] [--samples 100] [--config eval.yaml]
 
+With `--fit-rerank FILE` it also writes the planner's second stage (`plan.rerank`,
+plan/rerank.py) for one of the models (`--fit-for RUN`, default the first): a logistic regression
+of success on the score's logit and the image's cues over the candidates that pass the
+free-space check. Fit it on training objects (`--training-meshes` lets --meshes be the models'
+own: a folder of some of the training meshes), never on the held-out ones it is measured on:
+
+    python benchmarks/plan_candidates.py --model RUN --meshes TRAIN_SUBSET --trials 180 \\
+        --out DIR --training-meshes --fit-rerank rerank.json
+    plan eval --model RUN --meshes HELDOUT --trials 180 --out EVAL --policy rank50,fast \\
+        --rerank rerank.json
+
 Resumable: each trial's table is DIR/trials/NNNNN.npz, written whole or not at all, and a rerun
 with the same arguments scores only the trials that are missing. DIR/report.json and
 DIR/candidates.png hold the figures.
@@ -51,7 +62,7 @@ from datagen.config import ConfigError  # noqa: E402
 from datagen.shards import DatasetError  # noqa: E402
 from plan.config import load_eval_config  # noqa: E402
 from plan.evaluate import (EvalError, _policy_key, grasp_outcomes, load_heldout,  # noqa: E402
-                           object_mask, refuse_training_meshes, trial_scene)
+                           object_mask, refuse_training_meshes, trial_scene, with_new_defaults)
 from plan.grasps import SurfaceCheck, sample_image_grasps, surface_depth  # noqa: E402
 from plan.rerank import (INPUTS, RerankError, Reranker, checkpoint_digest,  # noqa: E402
                          fit_logistic, image_cues, model_runs, rerank_inputs)
@@ -139,7 +150,8 @@ def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidat
                 "config": config.to_dict(), "objects": [o.name for o in objects]}
     out.mkdir(parents=True, exist_ok=True)
     settings_path = out / "settings.json"
-    if settings_path.is_file() and json.loads(settings_path.read_text()) != settings:
+    if settings_path.is_file() and with_new_defaults(json.loads(settings_path.read_text()),
+                                                     settings) != settings:
         raise EvalError(f"--out {out} holds candidates of other settings (models, meshes, "
                         "candidates, samples or config); use a new --out or the same arguments.")
     settings_path.write_text(json.dumps(settings, indent=2))
@@ -461,8 +473,11 @@ def main(argv: list[str] | None = None) -> int:
                              "training objects: a reranker fitted on held-out ones is no "
                              "measure of them)")
     parser.add_argument("--fit-rerank", metavar="FILE",
-                        help="write the planner's second stage (plan.rerank) for the first "
-                             "--model, fitted on these trials' candidates, to FILE (JSON)")
+                        help="write the planner's second stage (plan.rerank) for one "
+                             "--model (--fit-for), fitted on these trials' candidates, to FILE "
+                             "(JSON)")
+    parser.add_argument("--fit-for", metavar="RUN",
+                        help="the run of --model that --fit-rerank fits for (default the first)")
     args = parser.parse_args(argv)
     if args.trials < 1 or args.candidates < 1:
         parser.error("--trials and --candidates take a whole number of at least 1.")
@@ -478,14 +493,20 @@ def main(argv: list[str] | None = None) -> int:
                             args.samples or config.quality_samples,
                             training_meshes=args.training_meshes)
         if args.fit_rerank:
-            weights, fitted = fit_rerank(tables, models[0].label_threshold)
-            reranker = Reranker(weights, checkpoint_digest(model_runs(models[0])),
-                                str(models[0].run))
+            runs = [str(m.run) for m in models]
+            chosen = runs[0] if args.fit_for is None else str(Path(args.fit_for))
+            if chosen not in runs:
+                raise RerankError(f"--fit-for {args.fit_for}: not one of --model's runs; give "
+                                  f"one of {', '.join(runs)}.")
+            index = runs.index(chosen)
+            weights, fitted = fit_rerank(tables, models[index].label_threshold, index)
+            reranker = Reranker(weights, checkpoint_digest(model_runs(models[index])),
+                                runs[index])
             path = Path(args.fit_rerank)
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps({**reranker.to_dict(), "meshes": str(args.meshes),
                                         **fitted}, indent=2))
-            print(f"rerank weights for {models[0].run} on {fitted['candidates']} candidates of "
+            print(f"rerank weights for {runs[index]} on {fitted['candidates']} candidates of "
                   f"{fitted['trials']} trials ({100 * fitted['success_rate']:.1f}% succeed): "
                   + ", ".join(f"{name} {w:+.3f}" for name, w in zip(INPUTS, weights))
                   + f"; wrote {path}")

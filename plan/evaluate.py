@@ -301,7 +301,7 @@ def summarise(records: list[dict], policies: list[str]) -> dict:
     return out
 
 
-def _with_new_defaults(old: dict, new: dict) -> dict:
+def with_new_defaults(old: dict, new: dict) -> dict:
     """`old` settings with every config key it lacks taken at its default, so that an
     evaluation written before a key existed resumes when the key keeps its default value."""
     defaults = EvalConfig().to_dict()
@@ -332,7 +332,7 @@ def evaluate_policies(model: PlanningModel, meshes: str | Path, trials: int, pol
                 "config": config.to_dict(), "objects": [o.name for o in objects]}
     settings_path = out / "settings.json"
     trials_path = out / TRIALS_NAME
-    if settings_path.is_file() and _with_new_defaults(json.loads(settings_path.read_text()),
+    if settings_path.is_file() and with_new_defaults(json.loads(settings_path.read_text()),
                                                       settings) != settings:
         raise EvalError(f"--out {out} holds an evaluation with other settings (model, meshes, "
                         "policies or config); use a new --out folder, or the same arguments "

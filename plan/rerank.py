@@ -110,7 +110,9 @@ def checkpoint_digest(runs) -> str:
     """The networks a rerank file's weights belong to: sha256 of a run's best.pt (what
     `sha256sum best.pt` prints), or for an ensemble's runs, of their digests joined."""
     digests = [hashlib.sha256((Path(run) / "best.pt").read_bytes()).hexdigest() for run in runs]
-    return digests[0] if len(digests) == 1 else hashlib.sha256(" ".join(digests).encode()).hexdigest()
+    if len(digests) == 1:
+        return digests[0]
+    return hashlib.sha256(" ".join(digests).encode()).hexdigest()
 
 
 def model_runs(model) -> list[Path]:
@@ -155,7 +157,8 @@ def load_reranker(path: str | Path, runs: list[Path]) -> Reranker:
     except json.JSONDecodeError as exc:
         raise RerankError(f"plan.rerank {path}: not JSON ({exc}); give a file written by "
                           "benchmarks/plan_candidates.py --fit-rerank.") from None
-    if tuple(data.get("inputs", ())) != INPUTS or len(data.get("weights", ())) != len(INPUTS):
+    if not isinstance(data, dict) or tuple(data.get("inputs", ())) != INPUTS \
+            or len(data.get("weights", ())) != len(INPUTS):
         raise RerankError(f"plan.rerank {path}: its inputs are not {', '.join(INPUTS)}; fit it "
                           "again with this version's benchmarks/plan_candidates.py --fit-rerank.")
     mtimes = tuple((Path(run) / "best.pt").stat().st_mtime for run in runs)
