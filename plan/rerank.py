@@ -57,8 +57,7 @@ def table_mask(depth: np.ndarray, above: float = ABOVE_TABLE, iterations: int = 
             break
         coef = np.linalg.lstsq(design[keep], 1.0 / z[keep], rcond=None)[0]
         keep = np.abs(z - 1.0 / (design @ coef)) < above
-    all_rows, all_cols = np.mgrid[0:height, 0:width]
-    inverse = coef[0] * all_rows + coef[1] * all_cols + coef[2]
+    inverse = (coef[0] * np.arange(height))[:, None] + coef[1] * np.arange(width) + coef[2]
     plane = np.where(inverse > 0, 1.0 / np.maximum(inverse, 1e-12), np.inf)
     return np.isfinite(depth) & (depth > 0) & (depth < plane - above)
 
