@@ -41,7 +41,10 @@ own: a folder of some of the training meshes), never on the held-out ones it is 
         --rerank rerank.json
 
 Resumable: each trial's table is DIR/trials/NNNNN.npz, written whole or not at all, and a rerun
-with the same arguments scores only the trials that are missing. DIR/report.json and
+with the same arguments scores only the trials that are missing. A rerun with more runs after
+the same --model list scores the tables' candidates with the new runs only, without judging
+them again (minutes instead of the physics' half hour): how a reranker is fitted for a newly
+trained network on tables made for an older one. DIR/report.json and
 DIR/candidates.png hold the figures.
 """
 
@@ -150,10 +153,13 @@ def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidat
                 "config": config.to_dict(), "objects": [o.name for o in objects]}
     out.mkdir(parents=True, exist_ok=True)
     settings_path = out / "settings.json"
-    if settings_path.is_file() and with_new_defaults(json.loads(settings_path.read_text()),
-                                                     settings) != settings:
-        raise EvalError(f"--out {out} holds candidates of other settings (models, meshes, "
-                        "candidates, samples or config); use a new --out or the same arguments.")
+    if settings_path.is_file():
+        stored = with_new_defaults(json.loads(settings_path.read_text()), settings)
+        added = settings["models"][:len(stored["models"])] == stored["models"]
+        if {**stored, "models": settings["models"]} != settings or not added:
+            raise EvalError(f"--out {out} holds candidates of other settings (models, meshes, "
+                            "candidates, samples or config); use a new --out, the same "
+                            "arguments, or the same --model with more runs after it.")
     settings_path.write_text(json.dumps(settings, indent=2))
     folder = out / "trials"
     folder.mkdir(exist_ok=True)
@@ -166,14 +172,24 @@ def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidat
                 np.savez(handle, **table)
         with np.load(path) as data:
             table = {k: data[k] for k in data.files}
-        if any(name not in table for name in (*FEATURES, "collides_with")):  # an older table
+        older = any(name not in table for name in (*FEATURES, "collides_with"))
+        scored = len(table["scores"])
+        if older or scored < len(models):
+            # an older table, or one written with fewer of the models: complete it without
+            # judging its candidates again (the physics is most of a table's cost)
             from plan.grasps import ImageGrasps
 
             scene = trial_scene(trial, objects, models[0], config.seed)
             grasps = ImageGrasps.make(table["centers"], table["angles"], table["depths"])
-            table.update(image_features(scene, table["centers"], table["angles"]),
-                         collides_with=collides_with(scene, objects[scene.object_index], grasps,
-                                                     table["collision_free"]))
+            if older:
+                table.update(image_features(scene, table["centers"], table["angles"]),
+                             collides_with=collides_with(scene, objects[scene.object_index],
+                                                         grasps, table["collision_free"]))
+            if scored < len(models):
+                more = [m.scorer(scene.depth, scene.intr, config.plan.batch_size)(grasps)
+                        if len(grasps) else np.zeros(0, np.float32) for m in models[scored:]]
+                table["scores"] = np.concatenate([table["scores"],
+                                                  np.stack(more).astype(np.float32)])
             with atomic_write(path) as tmp, open(tmp, "wb") as handle:
                 np.savez(handle, **table)
         tables.append(table)

@@ -393,6 +393,26 @@ def test_candidate_tables_hold_rank50s_candidates_and_pick(run, meshes, tmp_path
     assert candidates.main([*args[:2], "--meshes", str(tmp_path / "none"), *args[4:]]) == 2
     errors = capsys.readouterr().err.strip().splitlines()
     assert len(errors) == 2 and "--out" in errors[0] and "--meshes" in errors[1]
+    # a second run after the first scores the tables' candidates without judging them again
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    for name in ("best.pt", "config.json", "normalisation.json", "split.json"):
+        (copy / name).write_bytes((run / name).read_bytes())
+    before = {}
+    for path in (out / "trials").iterdir():
+        with np.load(path) as t:
+            before[path.name] = {k: t[k] for k in t.files}
+    assert candidates.main(["--model", f"{run},{copy}", *args[2:]]) == 0
+    for name, old in before.items():
+        with np.load(out / "trials" / name) as t:
+            assert len(t["scores"]) == 2
+            np.testing.assert_allclose(t["scores"][1], t["scores"][0], atol=1e-6)  # one network
+            for key, value in old.items():
+                if key != "scores":
+                    np.testing.assert_array_equal(t[key], value)
+    capsys.readouterr()
+    assert candidates.main(["--model", str(copy), *args[2:]]) == 2  # not the tables' first run
+    assert "more runs after it" in capsys.readouterr().err
 
 
 def test_candidate_report_on_known_tables():
