@@ -80,12 +80,18 @@ class HeldOutObject:
     checker: CollisionChecker
 
 
-def refuse_training_meshes(meshes: str | Path, model: PlanningModel) -> list[Path]:
-    """The mesh files of the folder `meshes`; EvalError if it has none or if any of them is an
-    object of the model's training split (by the object id its dataset's ingest gives it)."""
+def mesh_paths(meshes: str | Path) -> list[Path]:
+    """The mesh files of the folder `meshes`; EvalError if it has none."""
     paths = list_meshes(meshes)
     if not paths:
         raise EvalError(f"--meshes {meshes}: no mesh files (.obj .stl .ply .off .glb) in it.")
+    return paths
+
+
+def refuse_training_meshes(meshes: str | Path, model: PlanningModel) -> list[Path]:
+    """The mesh files of the folder `meshes` (`mesh_paths`); EvalError if any of them is an
+    object of the model's training split (by the object id its dataset's ingest gives it)."""
+    paths = mesh_paths(meshes)
     seen = model.training_object_ids()
     clash = [p.name for p in paths if object_id_for(p, model.build.ingest) in seen]
     if clash:
@@ -103,12 +109,7 @@ def load_heldout(meshes: str | Path, model: PlanningModel,
     model's training split, unless `training_meshes` (a measurement on training objects, such
     as fitting a reranker: benchmarks/plan_candidates.py --training-meshes)."""
     build = model.build
-    if training_meshes:
-        paths = list_meshes(meshes)
-        if not paths:
-            raise EvalError(f"--meshes {meshes}: no mesh files (.obj .stl .ply .off .glb) in it.")
-    else:
-        paths = refuse_training_meshes(meshes, model)
+    paths = mesh_paths(meshes) if training_meshes else refuse_training_meshes(meshes, model)
     objects, skipped = [], []
     for path in paths:
         try:

@@ -62,21 +62,40 @@ def table_mask(depth: np.ndarray, above: float = ABOVE_TABLE, iterations: int = 
     return np.isfinite(depth) & (depth > 0) & (depth < plane - above)
 
 
-def image_cues(mask: np.ndarray, centers: np.ndarray, angles: np.ndarray) -> dict[str, np.ndarray]:
-    """What the image alone says of each grasp's place on the object (mask: bool (H, W), its
-    pixels): the distance of its centre from the centroid of the pixels over the square root of
-    their count (0 at the centre, about 0.5 at the rim of a round object), and |cos| of the angle
-    between its jaw axis and the pixels' major axis (0: the jaws close across the object's long
-    side). NaN where the mask has fewer than 2 pixels."""
+@dataclass(frozen=True)
+class MaskShape:
+    """What a grasp's cues need of the object's pixels: their centroid (row, col), the square
+    root of their count, and their major axis (unit (row, col))."""
+
+    centroid: np.ndarray
+    scale: float
+    major_axis: np.ndarray
+
+
+def mask_shape(mask: np.ndarray) -> MaskShape | None:
+    """The MaskShape of the pixels of `mask` (bool (H, W)); None with fewer than 2 of them."""
     rows, cols = np.nonzero(mask)
     if len(rows) < 2:
+        return None
+    _, vectors = np.linalg.eigh(np.cov(np.stack([rows, cols])))
+    return MaskShape(np.array([rows.mean(), cols.mean()]), float(np.sqrt(len(rows))),
+                     vectors[:, -1])
+
+
+def image_cues(mask: np.ndarray | MaskShape | None, centers: np.ndarray,
+               angles: np.ndarray) -> dict[str, np.ndarray]:
+    """What the image alone says of each grasp's place on the object (mask: bool (H, W), its
+    pixels, or their `mask_shape`): the distance of its centre from the centroid of the pixels
+    over the square root of their count (0 at the centre, about 0.5 at the rim of a round
+    object), and |cos| of the angle between its jaw axis and the pixels' major axis (0: the jaws
+    close across the object's long side). NaN where the mask has fewer than 2 pixels."""
+    shape = mask if mask is None or isinstance(mask, MaskShape) else mask_shape(mask)
+    if shape is None:
         return {"centroid_distance": np.full(len(centers), np.nan),
                 "axis_alignment": np.full(len(centers), np.nan)}
-    centroid = np.array([rows.mean(), cols.mean()])
-    _, vectors = np.linalg.eigh(np.cov(np.stack([rows, cols])))
     jaw = np.stack([np.sin(angles), np.cos(angles)], 1)  # (row, col), as the sampler's angles
-    return {"centroid_distance": np.linalg.norm(centers - centroid, axis=1) / np.sqrt(len(rows)),
-            "axis_alignment": np.abs(jaw @ vectors[:, -1])}
+    return {"centroid_distance": np.linalg.norm(centers - shape.centroid, axis=1) / shape.scale,
+            "axis_alignment": np.abs(jaw @ shape.major_axis)}
 
 
 def rerank_inputs(score: np.ndarray, centroid_distance: np.ndarray,
@@ -136,12 +155,9 @@ class Reranker:
 
 
 @lru_cache(maxsize=8)
-def _read(path: str) -> dict:
-    return json.loads(Path(path).read_text())
-
-
-@lru_cache(maxsize=8)
 def _digest(runs: tuple[str, ...], mtimes: tuple[float, ...]) -> str:
+    # hashed once per process and checkpoint (plan eval checks the file every trial); the
+    # modification times are in the key so that a rewritten best.pt is hashed again
     return checkpoint_digest(runs)
 
 
@@ -149,7 +165,7 @@ def load_reranker(path: str | Path, runs: list[Path]) -> Reranker:
     """The rerank file at `path` for the network of the run folders `runs` (`model_runs`);
     RerankError if it is not one, or was fitted for another network."""
     try:
-        data = _read(str(path))
+        data = json.loads(Path(path).read_text())
     except FileNotFoundError:
         raise RerankError(f"plan.rerank {path}: no such file; write one with "
                           "`python benchmarks/plan_candidates.py --fit-rerank FILE`.") from None
@@ -178,13 +194,14 @@ class RerankScore:
     def __init__(self, score: Callable[[ImageGrasps], np.ndarray], reranker: Reranker,
                  depth: np.ndarray, mask: np.ndarray, depth_window: int):
         self.score, self.reranker = score, reranker
-        self.depth, self.mask, self.depth_window = depth, mask, depth_window
+        self.depth, self.depth_window = depth, depth_window
+        self.shape = mask_shape(mask)  # once an image: the policies score it several times
 
     def __call__(self, grasps: ImageGrasps) -> np.ndarray:
         p = self.score(grasps)
         if len(grasps) == 0:
             return np.zeros(0)
-        cues = image_cues(self.mask, grasps.centers, grasps.angles)
+        cues = image_cues(self.shape, grasps.centers, grasps.angles)
         offset = grasps.depths - surface_depth(self.depth, grasps.centers, self.depth_window)
         z = self.reranker.logits(rerank_inputs(p, cues["centroid_distance"],
                                                cues["axis_alignment"], offset))

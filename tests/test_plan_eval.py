@@ -413,6 +413,11 @@ def test_candidate_tables_hold_rank50s_candidates_and_pick(run, meshes, tmp_path
     capsys.readouterr()
     assert candidates.main(["--model", str(copy), *args[2:]]) == 2  # not the tables' first run
     assert "more runs after it" in capsys.readouterr().err
+    # tables written before a config key existed resume while the key keeps its default
+    stored = json.loads((out / "settings.json").read_text())
+    del stored["config"]["plan"]["rerank"]
+    (out / "settings.json").write_text(json.dumps(stored))
+    assert candidates.main(["--model", f"{run},{copy}", *args[2:]]) == 0
 
 
 def test_candidate_report_on_known_tables():
