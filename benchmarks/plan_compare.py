@@ -8,7 +8,11 @@ record in trials.jsonl: collision-free and robust quality above `--threshold` (d
 Dex-Net's), so a model trained on labels at another threshold is judged by the same rule.
 
     python benchmarks/plan_compare.py BASELINE_EVAL OTHER_EVAL [--threshold 0.002]
-        [--policies cem rank50 ...]
+        [--policies cem rank50 ...] [--pair rank50:rank100 ...]
+
+`--pair A:B` pairs BASELINE's policy A with OTHER's policy B instead of same-named policies, so
+two policies of one evaluation compare trial by trial too (give the folder twice). A trial's
+scene does not depend on the policy, only its plan does.
 """
 
 from __future__ import annotations
@@ -32,14 +36,17 @@ def trials(folder: Path) -> dict[tuple[int, str], dict]:
     return {(r["trial"], r["policy"]): r for r in records}
 
 
-def compare(base: dict, other: dict, policy: str, threshold: float) -> dict:
-    """Success of `policy` in both evaluations on their common trials, and the paired difference
-    (other - base) with its 95% normal interval."""
-    common = sorted(t for (t, p) in base if p == policy and (t, policy) in other)
+def compare(base: dict, other: dict, policy: str, threshold: float,
+            other_policy: str | None = None) -> dict:
+    """Success of `policy` in both evaluations (of `other_policy` in `other`, when given) on their
+    common trials, and the paired difference (other - base) with its 95% normal interval."""
+    mate = other_policy or policy
+    common = sorted(t for (t, p) in base if p == policy and (t, mate) in other)
     if not common:
-        raise SystemExit(f"policy {policy}: no trial evaluated in both folders.")
+        raise SystemExit(f"policy {policy}" + (f" against {mate}" if mate != policy else "")
+                         + ": no trial evaluated in both folders.")
     for t in common:
-        a, b = base[(t, policy)], other[(t, policy)]
+        a, b = base[(t, policy)], other[(t, mate)]
         if (a["object"], a["pose_index"]) != (b["object"], b["pose_index"]):
             raise SystemExit(f"trial {t}: the two evaluations planned on other scenes; give two "
                              "evaluations with the same seed, meshes and render settings.")
@@ -48,34 +55,46 @@ def compare(base: dict, other: dict, policy: str, threshold: float) -> dict:
         return int(bool(r["collision_free"]) and r["robust_quality"] > threshold)
 
     a = [ok(base[(t, policy)]) for t in common]
-    b = [ok(other[(t, policy)]) for t in common]
+    b = [ok(other[(t, mate)]) for t in common]
     n = len(common)
     diff = [y - x for x, y in zip(a, b)]
     mean = sum(diff) / n
     sd = math.sqrt(sum((d - mean) ** 2 for d in diff) / max(n - 1, 1))
-    return {"policy": policy, "trials": n, "base": sum(a) / n, "other": sum(b) / n,
+    return {"policy": policy if mate == policy else f"{policy}:{mate}", "trials": n, "base": sum(a) / n, "other": sum(b) / n,
             "base_interval": wilson_interval(sum(a), n), "other_interval": wilson_interval(sum(b), n),
             "difference": mean, "interval": (mean - 1.96 * sd / math.sqrt(n),
                                              mean + 1.96 * sd / math.sqrt(n)),
             "gained": sum(d > 0 for d in diff), "lost": sum(d < 0 for d in diff)}
 
 
-def main() -> None:
+def pair_of(text: str) -> tuple[str, str]:
+    a, sep, b = text.partition(":")
+    if not (sep and a and b):
+        raise SystemExit(f"--pair {text}: give two policy names joined by a colon, as rank50:rank100.")
+    return a, b
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("base", type=Path)
     parser.add_argument("other", type=Path)
     parser.add_argument("--threshold", type=float, default=0.002)
     parser.add_argument("--policies", nargs="*", help="default: those both folders evaluated")
-    args = parser.parse_args()
+    parser.add_argument("--pair", nargs="*", default=[], metavar="A:B",
+                        help="BASE's policy A against OTHER's policy B (instead of --policies)")
+    args = parser.parse_args(argv)
     base, other = trials(args.base), trials(args.other)
+    pairs = [pair_of(text) for text in args.pair]
     policies = args.policies or sorted({p for _, p in base} & {p for _, p in other})
+    pairs = pairs or [(p, p) for p in policies]
     print(f"success = collision-free and robust quality > {args.threshold:g}; "
           f"{args.base} against {args.other}")
-    print(f"{'policy':<8} {'trials':>6} {'base':>22} {'other':>22} {'paired difference':>28}")
-    for policy in policies:
-        r = compare(base, other, policy, args.threshold)
+    width = max(8, *(len(a if a == b else f"{a}:{b}") for a, b in pairs))
+    print(f"{'policy':<{width}} {'trials':>6} {'base':>22} {'other':>22} {'paired difference':>28}")
+    for policy, mate in pairs:
+        r = compare(base, other, policy, args.threshold, mate)
         lo, hi = r["interval"]
-        print(f"{policy:<8} {r['trials']:>6} {r['base']:6.1%} [{r['base_interval'][0]:5.1%}-"
+        print(f"{r['policy']:<{width}} {r['trials']:>6} {r['base']:6.1%} [{r['base_interval'][0]:5.1%}-"
               f"{r['base_interval'][1]:5.1%}] {r['other']:6.1%} [{r['other_interval'][0]:5.1%}-"
               f"{r['other_interval'][1]:5.1%}] {100 * r['difference']:+5.1f} pts "
               f"[{100 * lo:+.1f}, {100 * hi:+.1f}] +{r['gained']}/-{r['lost']}")

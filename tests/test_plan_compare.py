@@ -1,0 +1,68 @@
+"""benchmarks/plan_compare.py: trials paired by number, same-named policies or --pair A:B."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+
+def _module():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "plan_compare.py"
+    spec = importlib.util.spec_from_file_location("plan_compare", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _write(folder: Path, outcomes: dict[str, list[float]], poses=None) -> Path:
+    """A trials.jsonl of one record per trial and policy: robust quality as given, all collision
+    free, trial t on object "o{t % 3}" and stable pose poses[t] (default 0)."""
+    folder.mkdir()
+    lines = []
+    for policy, qualities in outcomes.items():
+        for t, q in enumerate(qualities):
+            lines.append(json.dumps({"trial": t, "policy": policy, "object": f"o{t % 3}",
+                                     "pose_index": poses[t] if poses else 0,
+                                     "collision_free": True, "robust_quality": q}))
+    (folder / "trials.jsonl").write_text("\n".join(lines) + "\n")
+    return folder
+
+
+def test_pairs_two_policies_of_one_evaluation(tmp_path, capsys):
+    pc = _module()
+    # rank50 holds trials 0-3, rank100 trials 2-5 (threshold 0.002): +2 -2 of 6, difference 0
+    folder = _write(tmp_path / "e", {"rank50": [.003, .003, .003, .003, 0, 0],
+                                     "rank100": [0, 0, .003, .003, .003, .003]})
+    base = other = pc.trials(folder)
+    r = pc.compare(base, other, "rank50", 0.002, "rank100")
+    assert (r["policy"], r["trials"], r["gained"], r["lost"]) == ("rank50:rank100", 6, 2, 2)
+    assert r["base"] == pytest.approx(4 / 6) and r["other"] == pytest.approx(4 / 6)
+    assert r["difference"] == 0
+    # the paired sd of differences +-1, 0: sqrt(4/5); the interval is +-1.96 sd / sqrt(6)
+    half = 1.96 * (4 / 5) ** 0.5 / 6 ** 0.5
+    assert r["interval"] == pytest.approx((-half, half))
+    pc.main([str(folder), str(folder), "--pair", "rank50:rank100"])
+    assert "rank50:rank100" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="joined by a colon"):
+        pc.main([str(folder), str(folder), "--pair", "rank50"])
+
+
+def test_same_named_policies_and_a_threshold(tmp_path):
+    pc = _module()
+    base = pc.trials(_write(tmp_path / "a", {"cem": [.001, .001, .003]}))
+    other = pc.trials(_write(tmp_path / "b", {"cem": [.003, .003, .003]}))
+    r = pc.compare(base, other, "cem", 0.002)
+    assert (r["gained"], r["lost"]) == (2, 0) and r["difference"] == pytest.approx(2 / 3)
+    # at a threshold under every quality both succeed everywhere
+    assert pc.compare(base, other, "cem", 0.0005)["difference"] == 0
+
+
+def test_refuses_evaluations_on_other_scenes(tmp_path):
+    pc = _module()
+    base = pc.trials(_write(tmp_path / "a", {"cem": [.003, .003]}))
+    other = pc.trials(_write(tmp_path / "b", {"cem": [.003, .003]}, poses=[0, 1]))
+    with pytest.raises(SystemExit, match="trial 1: the two evaluations planned on other scenes"):
+        pc.compare(base, other, "cem", 0.002)
+    with pytest.raises(SystemExit, match="policy cem against fast: no trial"):
+        pc.compare(base, other, "cem", 0.002, "fast")
