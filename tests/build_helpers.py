@@ -1,4 +1,5 @@
-"""Helpers the build tests share: a dataset's rows, and a build killed mid-way."""
+"""Helpers the tests share: a dataset's rows, a build killed mid-way, a benchmark script as a
+module."""
 
 from __future__ import annotations
 
@@ -14,6 +15,16 @@ from datagen.schema import FIELDS
 from datagen.shards import iter_shards, read_manifest
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def benchmark_module(name: str):
+    """benchmarks/NAME.py loaded as a module (the folder is not a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def shard_contents(folder: Path) -> dict[str, np.ndarray]:

@@ -1,18 +1,15 @@
 """benchmarks/plan_compare.py: trials paired by number, same-named policies or --pair A:B."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
+from build_helpers import benchmark_module
+
 
 def _module():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "plan_compare.py"
-    spec = importlib.util.spec_from_file_location("plan_compare", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark_module("plan_compare")
 
 
 def _write(folder: Path, outcomes: dict[str, list[float]], poses=None) -> Path:

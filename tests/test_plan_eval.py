@@ -16,6 +16,7 @@ from plan.evaluate import EvalError, load_heldout, parse_policies, wilson_interv
 from plan.grasps import ImageGrasps
 from plan.images import write_intrinsics
 from train.cli import main as train_main
+from build_helpers import benchmark_module
 from train_fixtures import make_rows, one_torch_thread, write_shards
 
 _one_thread = pytest.fixture(autouse=True)(one_torch_thread)
@@ -332,13 +333,7 @@ def test_an_ensemble_scores_the_mean_of_its_runs(run, tmp_path, capsys):
 
 
 def _candidates_module():
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "plan_candidates.py"
-    spec = importlib.util.spec_from_file_location("plan_candidates", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return benchmark_module("plan_candidates")
 
 
 def test_candidate_tables_hold_rank50s_candidates_and_pick(run, meshes, tmp_path, capsys):
