@@ -152,6 +152,8 @@ class Step:
     needs: tuple[str, ...] = ()
     extra: bool = False  # claim 9's own compute, beyond the budget's hours
     like: str = ""  # steps of one kind and `like` (network, data, trials) cost alike
+    rated_s: float | None = None  # the estimate by this machine's measured rates alone, where
+    # estimate_s was taken from done steps (estimated_from_ledger)
 
 
 @dataclass
@@ -467,8 +469,10 @@ def study_steps(study: Study) -> list[Step]:
 
 def estimated_from_ledger(study: Study, steps: list[Step]) -> list[Step]:
     """`steps` with each step not done re-estimated by the done steps it is like (the same kind
-    and `like`): the median of their seconds, as this machine ran them. The sizing estimates
-    (measured rates of a short probe) stand where no such step is done yet."""
+    and `like`): the median of their seconds, as the machines that ran them ran them (a ledger's
+    steps may come from other machines, and from loaded ones). The sizing estimates (measured
+    rates of a short probe on this machine) stand where no such step is done yet, and are kept
+    as `rated_s` where they are replaced."""
     import statistics
 
     spent: dict[tuple[str, str], list[float]] = {}
@@ -476,7 +480,8 @@ def estimated_from_ledger(study: Study, steps: list[Step]) -> list[Step]:
         if step.like and is_done(study, step.name):
             seconds = json.loads(step_file(study, step.name).read_text())["seconds"]
             spent.setdefault((step.kind, step.like), []).append(seconds)
-    return [replace(step, estimate_s=statistics.median(spent[(step.kind, step.like)]))
+    return [replace(step, estimate_s=statistics.median(spent[(step.kind, step.like)]),
+                    rated_s=step.estimate_s)
             if (step.kind, step.like) in spent and not is_done(study, step.name) else step
             for step in steps]
 
@@ -543,9 +548,14 @@ def print_plan(study: Study, steps: list[Step], show_done: bool = True) -> None:
     extra = sum(s.estimate_s for s in left if s.extra)
     total = sum(v[1] for v in by_kind.values()) - extra
     b = study.budget
-    sized = (" at this machine's measured rates" if b.epochs or b.steps
-             else f" (budget {b.hours:g} h)")
-    print(f"estimated compute left: {total / 3600:.2f} h{sized}")
+    sized = "" if b.epochs or b.steps else f" (budget {b.hours:g} h)"
+    rated = sum(s.estimate_s if s.rated_s is None else s.rated_s for s in left if not s.extra)
+    by_done = any(s.rated_s is not None for s in left)
+    print(f"estimated compute left: {total / 3600:.2f} h{sized}"
+          + (f" by the done steps like each (their seconds, on the machines that ran them); "
+             f"{rated / 3600:.2f} h at this machine's measured rates (measure-train, "
+             "measure-plan)" if by_done else
+             " at this machine's measured rates"))
     if extra or any(s.extra for s in steps):
         print(f"claim 9 (the planner's data, beyond the budget): ~{extra / 3600:.2f} h left")
 

@@ -165,10 +165,13 @@ def test_steps_left_are_estimated_by_the_done_steps_they_are_like(tmp_path, monk
              Step("plan-a-s0", "plan", 70.0, like="gqcnn2-32-rank50", **nothing)]
     for name, seconds in (("train-a-s0", 40.0), ("train-a-s1", 60.0), ("train-a-s2", 90.0)):
         write_step(study, name, {}, seconds)
-    got = {s.name: s.estimate_s for s in estimated_from_ledger(study, steps)}
+    estimated = estimated_from_ledger(study, steps)
+    got = {s.name: s.estimate_s for s in estimated}
     # the gqcnn2 run left takes the median of the three done; nothing done is like the others
     assert got == {"train-a-s0": 100.0, "train-a-s1": 100.0, "train-a-s2": 100.0,
                    "train-b-s0": 60.0, "train-c-s0": 500.0, "plan-a-s0": 70.0}
+    # the estimate by this machine's rates is kept beside the one taken from the done steps
+    assert {s.name: s.rated_s for s in estimated if s.rated_s is not None} == {"train-b-s0": 100.0}
 
 
 def test_claims_6_to_8_run_one_seed_only_where_the_first_seed_shows_a_large_effect(tmp_path,
