@@ -223,7 +223,7 @@ def design(b: Budget, claims: tuple[str, ...],
 # Their runs past the first seed are kept only where the first seed's effect is small: under 2
 # points of test accuracy (three seeds wherever the effect tested is under 2 points) or under
 # twice the sd of a difference of two one-seed runs, the seed sd pooled over claims 1 to 3's
-# cells. The decision is made once the claim's first seeds and two seeds of some cell of claims
+# cells. The decision is made once the claim's first seeds and two seeds of every cell of claims
 # 1 to 3 are done, and kept (WORK/seeds.json, copied to the ledger) however the sd moves later.
 ADAPTIVE = ("6", "7", "8")
 SMALL_EFFECT = 0.02
@@ -246,13 +246,17 @@ def _test_accuracy(study: Study, run: RunSpec) -> float | None:
 
 def pooled_seed_sd(study: Study) -> tuple[float, int] | None:
     """The sd of test accuracy over seeds pooled over claims 1 to 3's cells (variances weighted
-    by their degrees of freedom) and its degrees of freedom; None before any cell has two."""
+    by their degrees of freedom) and its degrees of freedom; None before every cell has two
+    seeds done (the second seeds of claims 1 to 3 come before those of claims 6 to 8, so the
+    wait delays nothing, and the sd then has a dozen degrees of freedom rather than one)."""
     squares, dof = 0.0, 0
-    for cell in design(study.budget, ("1", "2", "3")):
+    cells = {tuple(c.runs): c for c in design(study.budget, ("1", "2", "3"))}  # a cell of two
+    for cell in cells.values():  # claims (claim 2's no-aug runs are claim 1's) counts once
         values = [a for a in (_test_accuracy(study, r) for r in cell.runs) if a is not None]
-        if len(values) > 1:
-            squares += float(np.var(values, ddof=1)) * (len(values) - 1)
-            dof += len(values) - 1
+        if len(values) < 2:
+            return None
+        squares += float(np.var(values, ddof=1)) * (len(values) - 1)
+        dof += len(values) - 1
     return (float(np.sqrt(squares / dof)), dof) if dof else None
 
 
@@ -792,7 +796,11 @@ def main(argv: list[str] | None = None) -> int:
             paper = "" if v["paper"] is None else f", paper {100 * v['paper']:+.1f}"
             span = (f" [{100 * v['interval'][0]:+.1f}, {100 * v['interval'][1]:+.1f}]"
                     if v["interval"] else "")
-            print(f"  claim {key}: ours {100 * v['ours']:+.1f} points{span}{paper}: {v['verdict']}")
+            pair = v.get("paired_interval")
+            paired = (f" (paired by seed [{100 * pair[0]:+.1f}, {100 * pair[1]:+.1f}])"
+                      if pair else "")
+            print(f"  claim {key}: ours {100 * v['ours']:+.1f} points{span}{paper}: "
+                  f"{v['verdict']}{paired}")
         late = report["still_learning"]
         print(f"  {late['best_in_last_tenth']} of {late['runs']} runs chose a checkpoint in "
               "their last tenth of steps (still learning when they stopped)")

@@ -61,15 +61,23 @@ def _cell_row(study: Study, cell) -> dict:
 
 def _difference(a: dict, b: dict, metric: str = "test_accuracy") -> dict:
     """a - b of the seed means, with the standard error of that difference from the sample sds
-    (None with one seed) and its Welch-Satterthwaite degrees of freedom."""
+    (None with one seed) and its Welch-Satterthwaite degrees of freedom (the verdicts' rule);
+    and, where both arms ran the same seeds, the paired difference's: a run's split follows its
+    seed, so both arms of one seed train and test on the same ids, and the spread that the split
+    adds to each arm cancels in their per-seed difference (`paired`, beside the rule, not in it)."""
     x, y = a[metric], b[metric]
     if x["sd"] is None or y["sd"] is None:
-        return {"difference": x["mean"] - y["mean"], "se": None, "dof": None}
+        return {"difference": x["mean"] - y["mean"], "se": None, "dof": None, "paired": None}
     vx, vy = x["sd"] ** 2 / x["n"], y["sd"] ** 2 / y["n"]
     se = math.sqrt(vx + vy)
     dof = ((vx + vy) ** 2 / (vx ** 2 / (x["n"] - 1) + vy ** 2 / (y["n"] - 1))
            if vx + vy > 0 else float(x["n"] + y["n"] - 2))
-    return {"difference": x["mean"] - y["mean"], "se": se, "dof": dof}
+    paired = None
+    if a.get("seeds") is not None and a.get("seeds") == b.get("seeds"):
+        each = np.subtract(x["values"], y["values"])
+        paired = {"se": float(np.std(each, ddof=1) / math.sqrt(len(each))),
+                  "dof": float(len(each) - 1), "per_seed": [float(d) for d in each]}
+    return {"difference": x["mean"] - y["mean"], "se": se, "dof": dof, "paired": paired}
 
 
 # The verdict rules, fixed before the study's results were read (2026-12-21). Each compared
@@ -133,8 +141,10 @@ def _verdicts(differences: dict, tables: dict) -> dict:
         if verdict in ("not reproduced", "inconclusive") and key[0] in "234" and late > total / 2:
             verdict = (f"not testable at this budget ({late} of {total} no-augmentation runs "
                        "chose a step in their last tenth: still learning)")
+        paired = d.get("paired") and _interval(d["paired"] | {"difference": d["difference"]})
         out[key] = {"claim": kind, "paper": paper, "ours": d["difference"],
-                    "interval": list(interval) if interval else None, "verdict": verdict}
+                    "interval": list(interval) if interval else None, "verdict": verdict,
+                    "paired_interval": list(paired) if paired else None}
     return out
 
 
@@ -264,10 +274,13 @@ def _seed_decisions(study: Study) -> dict:
 
 
 def _rank_correlation(x: list[float], y: list[float]) -> float | None:
-    if len(x) < 3:
+    """Spearman's rho, tied values taking their mean rank (success rates of a few hundred trials
+    tie); None under 3 pairs or where either side is constant (no order to correlate)."""
+    from scipy.stats import spearmanr
+
+    if len(x) < 3 or len(set(x)) < 2 or len(set(y)) < 2:
         return None
-    rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
-    return float(np.corrcoef(rx, ry)[0, 1])
+    return float(spearmanr(x, y).statistic)
 
 
 def write_report(study: Study, cells, models, main_spec, complete: list | None = None,
@@ -282,7 +295,8 @@ def write_report(study: Study, cells, models, main_spec, complete: list | None =
     planning = _planning(study, models)
     differences = _differences(tables)
     policy = study.budget.plan_policy
-    success = [p["policies"][policy]["success_rate"] for p in planning]
+    full = [p for p in planning if p["train_share"] == 1.0]  # claim 5: claim 6's smaller
+    success = [p["policies"][policy]["success_rate"] for p in full]  # shares are its own
     report = {
         "budget": asdict(study.budget), "claims": list(study.claims),
         "complete_claims": list(study.claims) if complete is None else list(complete),
@@ -297,8 +311,8 @@ def write_report(study: Study, cells, models, main_spec, complete: list | None =
         "planner": _planner(study, cells),
         "still_learning": _still_learning(study, runs),
         "planning_rank_correlation": {
-            "val_accuracy": _rank_correlation([p["val_accuracy"] for p in planning], success),
-            "test_accuracy": _rank_correlation([p["test_accuracy"] for p in planning], success)},
+            "val_accuracy": _rank_correlation([p["val_accuracy"] for p in full], success),
+            "test_accuracy": _rank_correlation([p["test_accuracy"] for p in full], success)},
         "runs": {name: _result(study, f"train-{name}") for name in runs},
         "seed_decisions": _seed_decisions(study),
     }

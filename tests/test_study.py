@@ -185,24 +185,30 @@ def test_claims_6_to_8_run_one_seed_only_where_the_first_seed_shows_a_large_effe
     def done(run: str, accuracy: float) -> None:
         write_step(study, f"train-{run}", {"test": {"accuracy": accuracy}}, 1.0)
 
-    main = "g12-i1-px32-default"
-    for seed, accuracy in enumerate((0.76, 0.77, 0.78)):  # a seed sd of 1 point
-        done(f"gqcnn2-none-image-{main}-s{seed}", accuracy)
-    done(f"improved-none-object-{main}-s0", 0.78)
-    assert decide_seeds(study) == {}  # no claim has both first-seed runs yet
+    table_runs = list(dict.fromkeys(r for c in design(study.budget, ("1", "2", "3"))
+                                    for r in c.runs))
+    first, second = ([r for r in table_runs if r.seed == s] for s in (0, 1))
+    for run in first:
+        done(run.name, 0.78)  # improved-none-object-...-s0 among them: claims 7 and 8's base
     done("improved-none-object-g12-i1-px64-default-s0", 0.82)  # claim 7: +4 points
     done("improved-none-object-g12-i1-px32-fixed25-s0", 0.77)  # claim 8: +1 point
+    assert decide_seeds(study) == {}  # no seed sd yet
+    for run in second[:-1]:  # two seeds 1.41 points apart: a seed sd of 1 point in every cell
+        done(run.name, 0.78 + 0.01 * 2 ** 0.5)
+    assert decide_seeds(study) == {}  # not before every cell of claims 1 to 3 has two seeds
+    done(second[-1].name, 0.78 + 0.01 * 2 ** 0.5)
     decisions = decide_seeds(study)
-    # the threshold is 2 sqrt(2) x the pooled sd (2.8 points), above the issue's 2 points
+    # the threshold is 2 sqrt(2) x the pooled sd (2.8 points), above the issue's 2 points; one
+    # degree of freedom per distinct cell (claim 2's no-aug cells are claim 1's Improved ones)
     assert decisions["7"]["seeds"] == 1 and decisions["8"]["seeds"] == 3
     assert abs(decisions["7"]["threshold"] - 2 * 2 ** 0.5 * 0.01) < 1e-9
+    assert decisions["7"]["seed_sd_dof"] == len(second) == 11
     assert "6" not in decisions and one_seed_claims(study) == {"7"}
     cells = {c.claim: c for c in design(study.budget, study.claims, one_seed_claims(study))
              if c.row.get("px") == 64 or c.row.get("train_labels") == "fixed25"}
     assert [r.seed for r in cells["7"].runs] == [0] and [r.seed for r in cells["8"].runs] == [0, 1, 2]
     # a decision stands however the pooled sd moves afterwards
-    done(f"gqcnn2-none-pose-{main}-s0", 0.60)
-    done(f"gqcnn2-none-pose-{main}-s1", 0.80)
+    done(second[0].name, 0.60)
     assert decide_seeds(study)["7"] == decisions["7"]
 
 
@@ -236,3 +242,28 @@ def test_verdicts_follow_their_fixed_rules_on_known_differences(monkeypatch):
     assert got["2: all - none, pose"].startswith("not testable at this budget (5 of 6")
     assert got["3: sym,multz - sym,mult, image"] == "inconclusive (one seed)"
     assert got["4: ECE all - none, image"] == "reproduced"  # 0.03 against 0.05
+
+
+def test_claim_5s_rank_correlation_gives_ties_their_mean_rank_and_no_order_no_figure(monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
+    from study_report import _rank_correlation
+
+    assert _rank_correlation([0.5, 0.5, 0.5], [0.4, 0.5, 0.6]) is None  # one side constant
+    assert _rank_correlation([0.7, 0.8], [0.4, 0.5]) is None  # under 3 pairs
+    # accuracy ranks 1 2 3 4 against success ranks 1 2.5 2.5 4: rho = 4.5 / sqrt(5 x 4.5)
+    rho = _rank_correlation([0.70, 0.72, 0.74, 0.76], [0.40, 0.45, 0.45, 0.50])
+    assert abs(rho - 4.5 / (5 * 4.5) ** 0.5) < 1e-12
+
+
+def test_a_difference_of_two_arms_on_the_same_seeds_is_also_paired_seed_by_seed(monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
+    from study_report import _difference, _stats
+
+    # the split moves both arms alike (0.74, 0.80, 0.77); the effect is +2, +1, +3 points
+    a = {"seeds": [0, 1, 2], "test_accuracy": _stats([0.76, 0.81, 0.80])}
+    b = {"seeds": [0, 1, 2], "test_accuracy": _stats([0.74, 0.80, 0.77])}
+    d = _difference(a, b)
+    assert abs(d["difference"] - 0.02) < 1e-12
+    assert d["paired"]["dof"] == 2 and abs(d["paired"]["se"] - 0.01 / 3 ** 0.5) < 1e-12
+    assert d["se"] > 2 * d["paired"]["se"]  # Welch keeps the split's spread in each arm
+    assert _difference(a, dict(b, seeds=[0, 1, 3]))["paired"] is None  # other seeds: unpaired
