@@ -66,8 +66,10 @@ def _difference(a: dict, b: dict, metric: str = "test_accuracy") -> dict:
     seed, so both arms of one seed train and test on the same ids, and the spread that the split
     adds to each arm cancels in their per-seed difference (`paired`, beside the rule, not in it)."""
     x, y = a[metric], b[metric]
+    arms = [{k: arm[k] for k in ("mean", "sd", "n")} for arm in (x, y)]
     if x["sd"] is None or y["sd"] is None:
-        return {"difference": x["mean"] - y["mean"], "se": None, "dof": None, "paired": None}
+        return {"difference": x["mean"] - y["mean"], "se": None, "dof": None, "paired": None,
+                "arms": arms}
     vx, vy = x["sd"] ** 2 / x["n"], y["sd"] ** 2 / y["n"]
     se = math.sqrt(vx + vy)
     dof = ((vx + vy) ** 2 / (vx ** 2 / (x["n"] - 1) + vy ** 2 / (y["n"] - 1))
@@ -77,7 +79,8 @@ def _difference(a: dict, b: dict, metric: str = "test_accuracy") -> dict:
         each = np.subtract(x["values"], y["values"])
         paired = {"se": float(np.std(each, ddof=1) / math.sqrt(len(each))),
                   "dof": float(len(each) - 1), "per_seed": [float(d) for d in each]}
-    return {"difference": x["mean"] - y["mean"], "se": se, "dof": dof, "paired": paired}
+    return {"difference": x["mean"] - y["mean"], "se": se, "dof": dof, "paired": paired,
+            "arms": arms}
 
 
 # The verdict rules, fixed before the study's results were read (2026-12-21). Each compared
@@ -144,7 +147,8 @@ def _verdicts(differences: dict, tables: dict) -> dict:
         paired = d.get("paired") and _interval(d["paired"] | {"difference": d["difference"]})
         out[key] = {"claim": kind, "paper": paper, "ours": d["difference"],
                     "interval": list(interval) if interval else None, "verdict": verdict,
-                    "paired_interval": list(paired) if paired else None}
+                    "paired_interval": list(paired) if paired else None,
+                    "arms": d.get("arms"), "se": d["se"], "dof": d["dof"]}
     return out
 
 
@@ -175,6 +179,10 @@ def _differences(tables: dict) -> dict:
     a, b = _find(t, aug="sym,multz"), _find(t, aug="sym,mult")
     if a and b:
         out["3: sym,multz - sym,mult, image"] = _difference(a, b)
+    for first, second in (("sym,mult", "none"), ("all", "sym,multz")):  # the ablation's other
+        a, b = _find(t, aug=first), _find(t, aug=second)  # steps (paper -2.1 and -0.3),
+        if a and b:  # reported beside the claim's comparison, not judged
+            out[f"3: {first} - {second}, image"] = _difference(a, b)
     t = tables.get("6", [])
     if len(t) > 1:
         out[f"6: all - {t[0]['train_share']:g} of the training objects, object"] = _difference(
@@ -216,6 +224,28 @@ def _calibration(study: Study, runs: list) -> list[dict]:
                      "val_loss": r["val"]["loss"], "val_loss_T": r["val"]["calibrated"]["loss"],
                      "test_loss": r["test"]["loss"], "test_loss_T": r["test"]["calibrated"]["loss"]})
     return rows
+
+
+def _temperature_summary(rows: list[dict]) -> dict | None:
+    """When the temperature fitted on validation helps on test, over the runs: how often it
+    lowers or raises the test ECE and the test NLL (which it minimises on validation), the mean
+    changes, and whether the ECE's change follows the gap between the sides' positive rates or
+    the test side's calibration in the large (Spearman's rho; docs/training.md, "When
+    temperature scaling helps": a rate gap is an ECE floor no temperature lowers)."""
+    if not rows:
+        return None
+    ece = [r["test_ece_T"] - r["test_ece"] for r in rows]
+    nll = [r["test_loss_T"] - r["test_loss"] for r in rows]
+    gap = [abs(r["val_positive_rate"] - r["test_positive_rate"]) for r in rows]
+    bias = [abs(r["test_bias"]) for r in rows]
+    return {"runs": len(rows), "ece_lowered": sum(d < 0 for d in ece),
+            "ece_raised": sum(d > 0 for d in ece), "mean_ece_change": float(np.mean(ece)),
+            "nll_lowered": sum(d < 0 for d in nll), "mean_nll_change": float(np.mean(nll)),
+            "temperatures": [r["temperature"] for r in rows],
+            "ece_change_vs_rate_gap": _rank_correlation(gap, ece),
+            "ece_change_vs_test_bias": _rank_correlation(bias, ece),
+            "test_ece_above_noise_floor": sum(r["test_ece"] > r["test_ece_noise_floor"]
+                                              for r in rows)}
 
 
 def _planning(study: Study, models: list) -> list[dict]:
@@ -295,6 +325,13 @@ def write_report(study: Study, cells, models, main_spec, complete: list | None =
     planning = _planning(study, models)
     differences = _differences(tables)
     policy = study.budget.plan_policy
+    calibration = _calibration(study, runs)
+    planned = {p["run"]: p["policies"][policy] for p in planning}
+    for row in tables.get("6", []):  # claim 6 asks for planning as the objects grow: seed 0's
+        plan = planned.get(row["runs"][0])
+        row["plan_success"] = None if plan is None else {
+            "policy": policy, "success_rate": plan["success_rate"], "ci95": plan["ci95"],
+            "trials": plan["trials"], "run": row["runs"][0]}
     full = [p for p in planning if p["train_share"] == 1.0]  # claim 5: claim 6's smaller
     success = [p["policies"][policy]["success_rate"] for p in full]  # shares are its own
     report = {
@@ -307,7 +344,8 @@ def write_report(study: Study, cells, models, main_spec, complete: list | None =
         "steps_per_run": tables and next(iter(tables.values()))[0]["steps"],
         "tables": tables, "paper": PAPER, "differences": differences,
         "verdicts": _verdicts(differences, tables),
-        "calibration": _calibration(study, runs), "planning": planning,
+        "calibration": calibration, "temperature": _temperature_summary(calibration),
+        "planning": planning,
         "planner": _planner(study, cells),
         "still_learning": _still_learning(study, runs),
         "planning_rank_correlation": {

@@ -267,3 +267,22 @@ def test_a_difference_of_two_arms_on_the_same_seeds_is_also_paired_seed_by_seed(
     assert d["paired"]["dof"] == 2 and abs(d["paired"]["se"] - 0.01 / 3 ** 0.5) < 1e-12
     assert d["se"] > 2 * d["paired"]["se"]  # Welch keeps the split's spread in each arm
     assert _difference(a, dict(b, seeds=[0, 1, 3]))["paired"] is None  # other seeds: unpaired
+
+
+def test_the_temperature_summary_counts_where_the_validation_temperature_helps_on_test(monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
+    from study_report import _temperature_summary
+
+    def run(ece, ece_t, loss, loss_t, val_rate, test_rate, bias):
+        return {"test_ece": ece, "test_ece_T": ece_t, "test_loss": loss, "test_loss_T": loss_t,
+                "val_positive_rate": val_rate, "test_positive_rate": test_rate,
+                "test_bias": bias, "temperature": 1.1, "test_ece_noise_floor": 0.03}
+
+    rows = [run(0.05, 0.04, 0.40, 0.39, 0.40, 0.40, 0.01),  # sides alike: T helps
+            run(0.06, 0.05, 0.41, 0.40, 0.40, 0.42, 0.02),
+            run(0.07, 0.09, 0.42, 0.43, 0.40, 0.48, 0.08)]  # rates 8 points apart: T hurts
+    got = _temperature_summary(rows)
+    assert (got["runs"], got["ece_lowered"], got["ece_raised"], got["nll_lowered"]) == (3, 2, 1, 2)
+    assert abs(got["mean_ece_change"] - 0.0) < 1e-12
+    assert got["ece_change_vs_rate_gap"] > 0.8 and got["test_ece_above_noise_floor"] == 3
+    assert _temperature_summary([]) is None
