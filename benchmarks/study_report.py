@@ -145,7 +145,10 @@ def _verdicts(differences: dict, tables: dict) -> dict:
             verdict = (f"not testable at this budget ({late} of {total} no-augmentation runs "
                        "chose a step in their last tenth: still learning)")
         paired = d.get("paired") and _interval(d["paired"] | {"difference": d["difference"]})
-        out[key] = {"claim": kind, "paper": paper, "ours": d["difference"],
+        caveat = (f"{late} of {total} no-augmentation runs chose a step in their last tenth"
+                  if key[0] in "234" and total else None)  # whatever the verdict: still
+        out[key] = {"claim": kind, "paper": paper, "ours": d["difference"],  # learning favours
+                    "still_learning": caveat,  # "augmentation costs" on the image split
                     "interval": list(interval) if interval else None, "verdict": verdict,
                     "paired_interval": list(paired) if paired else None,
                     "arms": d.get("arms"), "se": d["se"], "dof": d["dof"]}
