@@ -1,0 +1,84 @@
+#!/usr/bin/env bash
+# The planner's measure (docs/planning.md, "The planner's measure"): GQ-CNN 2.0 trained on the
+# planner's own candidates from the study's 1,161 training objects (`datagen build --on-policy`,
+# nine image-sampled candidates to one mesh-sampled grasp), beside the same network trained on
+# mesh-sampled grasps of about as many rows, both on the object split for 4 epochs; each with
+# its second stage (`--rerank`) fitted on 60 training objects' candidates; then `plan eval` of
+# both, with and without it, on the 60 held-out objects, 4 trials each, with cem, fast, rank50,
+# random and oracle, and the paired comparisons.
+#   bash scripts/planner_measure.sh STUDY_WORK OUT
+# STUDY_WORK is a study work folder whose meshes are made (`benchmarks/study.py --work DIR
+# --budget cpu --max-steps 4` makes them: WORK/meshes/train and WORK/meshes/heldout); OUT (outside
+# the checkout) receives the datasets, runs and evaluations. Resumable: run it again after an
+# interruption and each build, run and evaluation continues where it stopped (a finished one is
+# checked and skipped). About 6 hours on 2 cores at 0.55 GQ-CNN 2.0 steps/s (fp32).
+# Environment (smaller values make a quick trial of the script itself): GRASPS (12), IMAGES (1),
+# MESH_GRASPS (48), MESH_IMAGES (2), EPOCHS (4), TRIALS (240), RERANK_OBJECTS (60),
+# RERANK_TRIALS (180), WORKERS (1), BATCH (128), EVERY (222: validations and checkpoints), POLICIES
+# (cem,fast,rank50,random,oracle).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if [ $# -ne 2 ]; then
+  echo "usage: bash scripts/planner_measure.sh STUDY_WORK OUT" >&2; exit 2
+fi
+work=$(realpath "$1"); mkdir -p "$2"; out=$(realpath "$2")
+for folder in "$work/meshes/train" "$work/meshes/heldout"; do
+  if [ ! -d "$folder" ]; then
+    echo "planner_measure: $folder is missing; make the study's meshes first:" \
+         "benchmarks/study.py --work $work --budget cpu --max-steps 4" >&2
+    exit 2
+  fi
+done
+bash scripts/setup.sh
+export PATH="$PWD/.venv/bin:$PATH"
+grasps=${GRASPS:-12}; images=${IMAGES:-1}
+mesh_grasps=${MESH_GRASPS:-48}; mesh_images=${MESH_IMAGES:-2}
+epochs=${EPOCHS:-4}; trials=${TRIALS:-240}; policies=${POLICIES:-cem,fast,rank50,random,oracle}
+rerank_objects=${RERANK_OBJECTS:-60}; rerank_trials=${RERANK_TRIALS:-180}
+workers=${WORKERS:-1}; every=${EVERY:-222}; batch=${BATCH:-128}
+
+echo "planner_measure: builds"
+datagen build --meshes "$work/meshes/train" --out "$out/onpolicy" --images-per-pose "$images" \
+  --grasps-per-object "$grasps" --on-policy --guiding-fraction 0.1 --quiet
+datagen build --meshes "$work/meshes/train" --out "$out/mesh" --images-per-pose "$mesh_images" \
+  --grasps-per-object "$mesh_grasps" --quiet
+
+printf '{"eval_every": %d, "checkpoint_every": %d}\n' "$every" "$every" > "$out/every.json"
+fit() {  # fit NAME DATA: GQ-CNN 2.0, object split, seed 0, EPOCHS epochs (or resume it)
+  local run=$out/run-$1
+  if [ -f "$run/last.pt" ]; then
+    train fit --out "$run" --resume
+  else
+    train fit --data "$out/$2" --out "$run" --split object --arch gqcnn2 --aug none \
+      --epochs "$epochs" --seed 0 --batch-size "$batch" --workers "$workers" --config "$out/every.json"
+  fi
+  train eval "$run" --json > "$run/eval.json"
+}
+echo "planner_measure: training"
+fit onpolicy onpolicy
+fit mesh mesh
+
+echo "planner_measure: second stages, fitted on $rerank_objects training objects"
+mkdir -p "$out/train-subset"
+count=$(ls "$work/meshes/train" | wc -l); stride=$(( count / rerank_objects ))
+[ "$stride" -ge 1 ] || stride=1  # every 19th of the study's 1,161 from the 7th, as planning.md
+ls "$work/meshes/train" | awk -v k="$stride" 'NR % k == 7 % k' | head -n "$rerank_objects" |
+while read -r f; do
+  ln -sf "$work/meshes/train/$f" "$out/train-subset/$f"
+done
+for name in onpolicy mesh; do
+  python benchmarks/plan_candidates.py --model "$out/run-onpolicy,$out/run-mesh" \
+    --meshes "$out/train-subset" --trials "$rerank_trials" --out "$out/candidates" \
+    --training-meshes --fit-rerank "$out/rerank-$name.json" --fit-for "$out/run-$name"
+done
+
+echo "planner_measure: plan eval on the held-out objects"
+for name in onpolicy mesh; do
+  plan eval --model "$out/run-$name" --meshes "$work/meshes/heldout" --trials "$trials" \
+    --out "$out/plan-$name" --policy "$policies"
+  plan eval --model "$out/run-$name" --meshes "$work/meshes/heldout" --trials "$trials" \
+    --out "$out/plan-$name-rerank" --policy "$policies" --rerank "$out/rerank-$name.json"
+done
+python benchmarks/plan_compare.py "$out/plan-mesh" "$out/plan-onpolicy"
+python benchmarks/plan_compare.py "$out/plan-mesh-rerank" "$out/plan-onpolicy-rerank"
+python benchmarks/plan_compare.py "$out/plan-onpolicy" "$out/plan-onpolicy-rerank"
