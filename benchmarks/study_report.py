@@ -145,10 +145,12 @@ def _verdicts(differences: dict, tables: dict) -> dict:
             verdict = (f"not testable at this budget ({late} of {total} no-augmentation runs "
                        "chose a step in their last tenth: still learning)")
         paired = d.get("paired") and _interval(d["paired"] | {"difference": d["difference"]})
+        # the count goes with every verdict of claims 2 to 4, "reproduced" included: a network
+        # still learning also favours "augmentation costs a little" on the image split
         caveat = (f"{late} of {total} no-augmentation runs chose a step in their last tenth"
-                  if key[0] in "234" and total else None)  # whatever the verdict: still
-        out[key] = {"claim": kind, "paper": paper, "ours": d["difference"],  # learning favours
-                    "still_learning": caveat,  # "augmentation costs" on the image split
+                  if key[0] in "234" and total else None)
+        out[key] = {"claim": kind, "paper": paper, "ours": d["difference"],
+                    "still_learning": caveat,
                     "interval": list(interval) if interval else None, "verdict": verdict,
                     "paired_interval": list(paired) if paired else None,
                     "arms": d.get("arms"), "se": d["se"], "dof": d["dof"]}
