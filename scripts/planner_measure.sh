@@ -54,8 +54,21 @@ fit() {  # fit NAME DATA: GQ-CNN 2.0, object split, seed 0, EPOCHS epochs (or re
   fi
   train eval "$run" --json > "$run/eval.json"
 }
+evaluate() {  # evaluate NAME [rerank]: plan eval on the held-out objects (or resume it)
+  if [ $# -eq 2 ]; then
+    plan eval --model "$out/run-$1" --meshes "$work/meshes/heldout" --trials "$trials" \
+      --out "$out/plan-$1-rerank" --policy "$policies" --rerank "$out/rerank-$1.json"
+  else
+    plan eval --model "$out/run-$1" --meshes "$work/meshes/heldout" --trials "$trials" \
+      --out "$out/plan-$1" --policy "$policies"
+  fi
+}
+# The on-policy network is evaluated as soon as it is trained: its figure is the measure's
+# first answer, and an interrupted measure has it before the mesh run ends.
 echo "planner_measure: training"
 fit onpolicy onpolicy
+echo "planner_measure: plan eval of the on-policy network on the held-out objects"
+evaluate onpolicy
 fit mesh mesh
 
 echo "planner_measure: second stages, fitted on $rerank_objects training objects"
@@ -73,12 +86,9 @@ for name in onpolicy mesh; do
 done
 
 echo "planner_measure: plan eval on the held-out objects"
-for name in onpolicy mesh; do
-  plan eval --model "$out/run-$name" --meshes "$work/meshes/heldout" --trials "$trials" \
-    --out "$out/plan-$name" --policy "$policies"
-  plan eval --model "$out/run-$name" --meshes "$work/meshes/heldout" --trials "$trials" \
-    --out "$out/plan-$name-rerank" --policy "$policies" --rerank "$out/rerank-$name.json"
-done
+evaluate mesh
+evaluate onpolicy rerank
+evaluate mesh rerank
 python benchmarks/plan_compare.py "$out/plan-mesh" "$out/plan-onpolicy"
 python benchmarks/plan_compare.py "$out/plan-mesh-rerank" "$out/plan-onpolicy-rerank"
 python benchmarks/plan_compare.py "$out/plan-onpolicy" "$out/plan-onpolicy-rerank"
