@@ -5,7 +5,7 @@
 # mesh-sampled grasps of about as many rows, both on the object split for 4 epochs; each with
 # its second stage (`--rerank`) fitted on 60 training objects' candidates; then `plan eval` of
 # both, with and without it, on the 60 held-out objects, 4 trials each, with cem, fast, rank50,
-# random and oracle, and the paired comparisons.
+# random and oracle, the paired comparisons and the table of them all (OUT/table.md).
 #   bash scripts/planner_measure.sh STUDY_WORK OUT
 # STUDY_WORK is a study work folder whose meshes are made (`benchmarks/study.py --work DIR
 # --budget cpu --max-steps 4` makes them: WORK/meshes/train and WORK/meshes/heldout); OUT (outside
@@ -92,3 +92,5 @@ evaluate mesh rerank
 python benchmarks/plan_compare.py "$out/plan-mesh" "$out/plan-onpolicy"
 python benchmarks/plan_compare.py "$out/plan-mesh-rerank" "$out/plan-onpolicy-rerank"
 python benchmarks/plan_compare.py "$out/plan-onpolicy" "$out/plan-onpolicy-rerank"
+python benchmarks/plan_table.py "on-policy=$out/plan-onpolicy" "on-policy + rerank=$out/plan-onpolicy-rerank" \
+  "mesh=$out/plan-mesh" "mesh + rerank=$out/plan-mesh-rerank" | tee "$out/table.md"

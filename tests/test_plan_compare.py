@@ -63,3 +63,26 @@ def test_refuses_evaluations_on_other_scenes(tmp_path):
         pc.compare(base, other, "cem", 0.002)
     with pytest.raises(SystemExit, match="policy cem against fast: no trial"):
         pc.compare(base, other, "cem", 0.002, "fast")
+
+
+def test_plan_table_puts_folders_side_by_side_with_the_gap_to_the_oracle(tmp_path, capsys):
+    pt = benchmark_module("plan_table")
+
+    def stats(successes, trials=4):
+        return {"trials": trials, "success_rate": successes / trials, "ci95": [0.1, 0.9]}
+
+    for name, policies in {"a": {"cem": stats(2), "random": stats(4), "oracle": stats(3)},
+                           "b": {"rank50": stats(1)}}.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "eval.json").write_text(json.dumps(
+            {"policies": policies, "seconds_per_plan": {"cem": 0.5}}))
+    pt.main([f"first={tmp_path / 'a'}", str(tmp_path / "b")])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "| evaluation | trials | `cem` | `random` | `oracle` | `rank50` | best - oracle |"
+    # the best policy other than random and the oracle itself: cem, 50% against 75%
+    assert lines[2] == ("| first | 4 | 50.0% [10.0%-90.0%] | 100.0% [10.0%-90.0%] | "
+                        "75.0% [10.0%-90.0%] |  | -25.0 pts |")
+    assert lines[3] == "| b | 4 |  |  |  | 25.0% [10.0%-90.0%] |  |"
+    assert "| first | 0.50 |  |  |  |" in lines
+    with pytest.raises(SystemExit, match="eval.json: no such file"):
+        pt.main([str(tmp_path / "missing")])

@@ -1,0 +1,74 @@
+"""`plan eval` folders side by side: one Markdown row a folder, one column a policy, each cell
+the success rate with its 95% Wilson interval as `plan eval` wrote it in eval.json; then the
+same table of seconds per plan, and each row's gap from its oracle where the folder has one.
+
+    python benchmarks/plan_table.py [LABEL=]EVAL_FOLDER ... [--policies cem fast rank50 ...]
+
+A folder's label is its name unless given as LABEL=FOLDER. Columns follow `--policies`, else
+the order in which the folders first name them. The figures are the evaluations' own (success:
+collision-free and robust quality above the threshold they were judged at); for trial-by-trial
+differences between two folders use `benchmarks/plan_compare.py`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def load(spec: str) -> tuple[str, dict]:
+    label, sep, folder = spec.partition("=")
+    path = Path(folder if sep else spec)
+    label = label if sep else path.name
+    result = path / "eval.json"
+    if not result.is_file():
+        raise SystemExit(f"{result}: no such file; give a folder whose `plan eval --out` has "
+                         "finished (a resumed evaluation writes it at its end).")
+    return label, json.loads(result.read_text())
+
+
+def cell(stats: dict | None) -> str:
+    if stats is None:
+        return ""
+    lo, hi = stats["ci95"]
+    return f"{stats['success_rate']:.1%} [{lo:.1%}-{hi:.1%}]"
+
+
+def table(evaluations: list[tuple[str, dict]], policies: list[str]) -> list[str]:
+    """The Markdown lines of the success table and of the seconds table."""
+    head = "| evaluation | trials | " + " | ".join(f"`{p}`" for p in policies) + " | best - oracle |"
+    rule = "|" + "---|" * (len(policies) + 3)
+    lines = [head, rule]
+    for label, result in evaluations:
+        stats = result["policies"]
+        trials = max((s["trials"] for s in stats.values()), default=0)
+        gap = ""
+        if "oracle" in stats:
+            others = [s["success_rate"] for p, s in stats.items() if p not in ("oracle", "random")]
+            if others:
+                gap = f"{100 * (max(others) - stats['oracle']['success_rate']):+.1f} pts"
+        lines.append(f"| {label} | {trials} | "
+                     + " | ".join(cell(stats.get(p)) for p in policies) + f" | {gap} |")
+    lines += ["", "| evaluation (seconds per plan) | " + " | ".join(f"`{p}`" for p in policies) + " |",
+              "|" + "---|" * (len(policies) + 1)]
+    for label, result in evaluations:
+        seconds = result.get("seconds_per_plan", {})
+        lines.append(f"| {label} | " + " | ".join(
+            f"{seconds[p]:.2f}" if p in seconds else "" for p in policies) + " |")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("folders", nargs="+", metavar="[LABEL=]EVAL_FOLDER")
+    parser.add_argument("--policies", nargs="*", help="columns, in order (default: every policy)")
+    args = parser.parse_args(argv)
+    evaluations = [load(spec) for spec in args.folders]
+    policies = args.policies or list(dict.fromkeys(
+        p for _, result in evaluations for p in result["policies"]))
+    print("\n".join(table(evaluations, policies)))
+
+
+if __name__ == "__main__":
+    main()
