@@ -1,6 +1,7 @@
 """`plan eval` folders side by side: one Markdown row a folder, one column a policy, each cell
-the success rate with its 95% Wilson interval as `plan eval` wrote it in eval.json; then the
-same table of seconds per plan, and each row's gap from its oracle where the folder has one.
+the success rate with its 95% Wilson interval as `plan eval` wrote it in eval.json, and each
+row's gap from its oracle where the folder has one; then the same table of mean seconds per
+plan (each policy's `mean_seconds`: compare them only between evaluations run alike).
 
     python benchmarks/plan_table.py [LABEL=]EVAL_FOLDER ... [--policies cem fast rank50 ...]
 
@@ -53,7 +54,7 @@ def table(evaluations: list[tuple[str, dict]], policies: list[str]) -> list[str]
     lines += ["", "| evaluation (seconds per plan) | " + " | ".join(f"`{p}`" for p in policies) + " |",
               "|" + "---|" * (len(policies) + 1)]
     for label, result in evaluations:
-        seconds = result.get("seconds_per_plan", {})
+        seconds = {p: s["mean_seconds"] for p, s in result["policies"].items() if "mean_seconds" in s}
         lines.append(f"| {label} | " + " | ".join(
             f"{seconds[p]:.2f}" if p in seconds else "" for p in policies) + " |")
     return lines

@@ -71,11 +71,11 @@ def test_plan_table_puts_folders_side_by_side_with_the_gap_to_the_oracle(tmp_pat
     def stats(successes, trials=4):
         return {"trials": trials, "success_rate": successes / trials, "ci95": [0.1, 0.9]}
 
-    for name, policies in {"a": {"cem": stats(2), "random": stats(4), "oracle": stats(3)},
+    for name, policies in {"a": {"cem": {**stats(2), "mean_seconds": 0.5}, "random": stats(4),
+                                 "oracle": stats(3)},
                            "b": {"rank50": stats(1)}}.items():
         (tmp_path / name).mkdir()
-        (tmp_path / name / "eval.json").write_text(json.dumps(
-            {"policies": policies, "seconds_per_plan": {"cem": 0.5}}))
+        (tmp_path / name / "eval.json").write_text(json.dumps({"policies": policies}))
     pt.main([f"first={tmp_path / 'a'}", str(tmp_path / "b")])
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "| evaluation | trials | `cem` | `random` | `oracle` | `rank50` | best - oracle |"
