@@ -22,8 +22,8 @@ mean, when several are given):
 - success against the predicted probability on candidates (the network's calibration where it
   plans, not on its test rows);
 - what the image alone says of a grasp's place on the object (`image_features`: distance from
-  the object's centroid, jaw axis against its major axis), the success of collision-free
-  candidates by it, and whether a second-stage ranker on the score and those cues, fitted on
+  the object's centroid, jaw axis against its major axis, the angle at which the jaws meet the
+  surface), the success of collision-free candidates by it, and whether a second-stage ranker on the score and those cues, fitted on
   half of the objects, picks better on the other half (`rerank`).
 
     python benchmarks/plan_candidates.py --model RUN[,RUN...] --meshes HELDOUT --trials 180 \\
@@ -68,12 +68,13 @@ from plan.evaluate import (EvalError, _policy_key, grasp_outcomes, load_heldout,
                            object_mask, refuse_training_meshes, trial_scene, with_new_defaults)
 from plan.grasps import SurfaceCheck, sample_image_grasps, surface_depth  # noqa: E402
 from plan.rerank import (INPUTS, RerankError, Reranker, checkpoint_digest,  # noqa: E402
-                         fit_logistic, image_cues, model_runs, rerank_inputs)
+                         fit_logistic, image_cues, jaw_contact_angles, model_runs,
+                         rerank_inputs)
 from train.metrics import roc_auc  # noqa: E402
 
 TOP_K = (10, 50, 250)
 BINS = np.linspace(0.0, 1.0, 11)
-FEATURES = ("centroid_distance", "axis_alignment")
+FEATURES = ("centroid_distance", "axis_alignment", "contact_angle")
 FREE, TABLE, OBJECT = 0, 1, 2  # what a candidate's gripper meets first (`collides_with`)
 
 
@@ -90,9 +91,11 @@ def collides_with(scene, obj, grasps, collision_free: np.ndarray) -> np.ndarray:
     return np.where(~clears_table, TABLE, np.where(collision_free, FREE, OBJECT)).astype(np.int8)
 
 
-def image_features(scene, centers: np.ndarray, angles: np.ndarray) -> dict[str, np.ndarray]:
-    """plan/rerank.py `image_cues` on the scene's rendered object mask."""
-    return image_cues(object_mask(scene), centers, angles)
+def image_features(scene, grasps, max_width: float) -> dict[str, np.ndarray]:
+    """plan/rerank.py `image_cues` on the scene's rendered object mask, and the jaws' contact
+    angle in degrees (`jaw_contact_angles`)."""
+    return {**image_cues(object_mask(scene), grasps.centers, grasps.angles),
+            "contact_angle": jaw_contact_angles(scene.depth, scene.intr, grasps, max_width)}
 
 
 def candidate_table(trial: int, objects, models, config, num_candidates: int,
@@ -128,7 +131,7 @@ def candidate_table(trial: int, objects, models, config, num_candidates: int,
             "centers": candidates.centers, "angles": candidates.angles,
             "depths": candidates.depths,
             "collides_with": collides_with(scene, obj, candidates, np.asarray(free, bool)),
-            **image_features(scene, candidates.centers, candidates.angles)}
+            **image_features(scene, candidates, first.max_width)}
 
 
 def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidates: int,
@@ -182,7 +185,7 @@ def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidat
             scene = trial_scene(trial, objects, models[0], config.seed)
             grasps = ImageGrasps.make(table["centers"], table["angles"], table["depths"])
             if older:
-                table.update(image_features(scene, table["centers"], table["angles"]),
+                table.update(image_features(scene, grasps, models[0].max_width),
                              collides_with=collides_with(scene, objects[scene.object_index],
                                                          grasps, table["collision_free"]))
             if scored < len(models):
@@ -238,6 +241,7 @@ def _mean_within_auc(tables, scorer, success_of, mask_of=None) -> tuple[float, i
 
 DISTANCE_BINS = (0.0, 0.1, 0.2, 0.3, 0.5, np.inf)
 ALIGNMENT_BINS = (0.0, 0.3, 0.7, 0.9, 1.0 + 1e-9)
+CONTACT_ANGLE_BINS = (0.0, 10.0, 20.0, 30.0, 45.0, 90.0 + 1e-9)  # degrees
 RERANK_K = 50
 
 
@@ -255,11 +259,11 @@ def _by_feature(tables, success_of, key: str, edges) -> list[dict]:
 
 
 def _rerank_inputs(t, scorer, k: int) -> np.ndarray:
-    """(n, 6): the score's logit, the image features, the depth offset (cm), the free-space
-    check, and 1: what the half-and-half measurement's ranker may use (plan/rerank.py
-    rerank_inputs with the check inserted before the bias)."""
+    """(n, 7): the score's logit, the image features, the depth offset (cm), the contact angle
+    (tens of degrees), the free-space check, and 1: what the half-and-half measurement's ranker
+    may use (plan/rerank.py rerank_inputs with the check inserted before the bias)."""
     x = rerank_inputs(scorer(t)[:k], t["centroid_distance"][:k], t["axis_alignment"][:k],
-                      t["depth_offset"][:k])
+                      t["depth_offset"][:k], t["contact_angle"][:k])
     return np.insert(x, x.shape[1] - 1, t["clear"][:k].astype(float), axis=1)
 
 
@@ -285,7 +289,7 @@ def rerank(tables, scorer, success_of, k: int = RERANK_K) -> dict:
             "reranked": float(reranked.mean()), "gained": int((reranked & ~alone).sum()),
             "lost": int((alone & ~reranked).sum()), "weights": weights,
             "inputs": ["logit(score)", "centroid_distance", "axis_alignment",
-                       "depth_offset_cm", "clear", "bias"]}
+                       "depth_offset_cm", "contact_angle_10deg", "clear", "bias"]}
 
 
 def fit_rerank(tables, threshold: float, model_index: int = 0) -> tuple[np.ndarray, dict]:
@@ -294,7 +298,7 @@ def fit_rerank(tables, threshold: float, model_index: int = 0) -> tuple[np.ndarr
     passes the free-space check (the planner's default puts the check before the score, so the
     reranker only ever sees such grasps). Returns the weights and what they were fitted on."""
     rows = [(rerank_inputs(t["scores"][model_index], t["centroid_distance"],
-                           t["axis_alignment"], t["depth_offset"]),
+                           t["axis_alignment"], t["depth_offset"], t["contact_angle"]),
              t["collision_free"] & (t["robust_quality"] > threshold), t["clear"]) for t in tables
             if len(t["clear"]) and np.isfinite(t["centroid_distance"]).all()]
     if not rows:
@@ -375,9 +379,13 @@ def report(tables: list[dict], names: list[str], threshold: float) -> dict:
                                                   DISTANCE_BINS)
         out["by_axis_alignment"] = _by_feature(tables, success_of, "axis_alignment",
                                                ALIGNMENT_BINS)
+        out["by_contact_angle"] = _by_feature(tables, success_of, "contact_angle",
+                                              CONTACT_ANGLE_BINS)
         out["centroid_distance_within_trial_auc_collision_free"] = _mean_within_auc(
             tables, lambda t: -t["centroid_distance"], success_of,
             lambda t: t["collision_free"])[0]
+        out["contact_angle_within_trial_auc_collision_free"] = _mean_within_auc(
+            tables, lambda t: -t["contact_angle"], success_of, lambda t: t["collision_free"])[0]
         for name, scorer in scorers.items():
             out["models"][name]["rerank"] = rerank(tables, scorer, success_of)
     return out
@@ -427,8 +435,13 @@ def print_report(rep: dict) -> None:
           + ", ".join(f"{r['bin'][0]:.1f}-{min(r['bin'][1], 1.0):.1f}: "
                       f"{100 * r['success_rate']:.1f}% of {r['collision_free']}"
                       for r in rep["by_axis_alignment"] if r["success_rate"] is not None))
+    print("  by the larger of the jaws' contact angles (degrees): "
+          + ", ".join(f"{r['bin'][0]:.0f}-{r['bin'][1]:.0f}: {100 * r['success_rate']:.1f}% of "
+                      f"{r['collision_free']}" for r in rep["by_contact_angle"]
+                      if r["success_rate"] is not None))
     print(f"  within a trial, the centroid distance alone ranks them with AUC "
-          f"{rep['centroid_distance_within_trial_auc_collision_free']:.3f}")
+          f"{rep['centroid_distance_within_trial_auc_collision_free']:.3f}, the contact angle "
+          f"alone with {rep['contact_angle_within_trial_auc_collision_free']:.3f}")
     print(f"best of the first {RERANK_K}: the score alone against the score reranked with the "
           "image's cues (logistic regression fitted on the other half of the objects)")
     for name, m in rep["models"].items():

@@ -98,7 +98,7 @@ def _grasp(args: argparse.Namespace) -> int:
     depth = inpaint(depth, config.inpaint_rescale)
     inference = POLICIES[config.policy].inference(config)
     score = rerank_score(model.scorer(depth, intr, config.batch_size, inference, config.views),
-                         config.rerank, model, depth, segmask, config.sampler.depth_window)
+                         config.rerank, model, depth, intr, segmask, config.sampler.depth_window)
     plan = plan_grasp(depth, intr, score,
                       config, model.max_width, np.random.default_rng(config.seed), segmask,
                       gripper=model.build.gripper,

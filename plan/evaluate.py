@@ -227,8 +227,8 @@ def run_trial(trial: int, policies: list[str], objects: list[HeldOutObject],
                 score = rerank_score(model.scorer(scene.depth, scene.intr,
                                                   config.plan.batch_size, inference,
                                                   config.plan.views),
-                                     config.plan.rerank, model, scene.depth, segmask,
-                                     config.plan.sampler.depth_window)
+                                     config.plan.rerank, model, scene.depth, scene.intr,
+                                     segmask, config.plan.sampler.depth_window)
                 plan = plan_grasp(scene.depth, scene.intr, score,
                                   config.plan, model.max_width, plan_rng, segmask,
                                   policy=policy, num_candidates=count,

@@ -5,9 +5,10 @@ objects (`benchmarks/plan_candidates.py --fit-rerank`).
 Every candidate of every image scored by the network and judged by the physics showed that the
 image holds cues the networks do not use (docs/planning.md, "Where the picks go wrong"): grasps
 near the centroid of the object's pixels hold far more often than grasps at its rim, and jaws
-that close across the object's major axis more often than along it. `plan.rerank: FILE` makes
-the policy's score P(success | logit, cues) with the weights of FILE; every policy that scores
-(rank, cem, fast) then optimises it instead of the network's probability.
+that close across the object's major axis more often than along it, and jaws that meet the
+surface square on far more often than at a slant (`jaw_contact_angles`). `plan.rerank: FILE`
+makes the policy's score P(success | logit, cues) with the weights of FILE; every policy that
+scores (rank, cem, fast) then optimises it instead of the network's probability.
 
 The object's pixels are the segmentation mask when one is given, else the pixels nearer the
 camera than the table plane fitted to the depth image (`table_mask`), so no camera pose is
@@ -27,7 +28,12 @@ import numpy as np
 
 from datagen.image_grasps import ImageGrasps, surface_depth
 
-INPUTS = ("logit", "centroid_distance", "axis_alignment", "depth_offset_cm", "bias")
+# Every input a rerank file may weigh, in the order a fit writes them. A file names the inputs
+# it weighs: one fitted before the contact angle existed names the others and is served as it is.
+INPUTS = ("logit", "centroid_distance", "axis_alignment", "depth_offset_cm",
+          "contact_angle_10deg", "bias")
+CONTACT_ANGLE_CAP = 45.0  # degrees: past the cone of friction 1, any slant slips alike
+GRADIENT_SIGMA = 1.0  # pixels: the smoothing of the depth gradient (the sampler's default)
 ABOVE_TABLE = 3e-3  # m: a pixel nearer than the fitted table plane by more is the object's
 LOGIT_CLIP = 1e-4  # probabilities are clipped to [this, 1 - this] before the logit
 
@@ -98,13 +104,70 @@ def image_cues(mask: np.ndarray | MaskShape | None, centers: np.ndarray,
             "axis_alignment": np.abs(jaw @ shape.major_axis)}
 
 
+def depth_gradient(depth: np.ndarray, sigma: float = GRADIENT_SIGMA) -> np.ndarray:
+    """(2, H, W): d depth / d row and d depth / d col of the depth image smoothed by a Gaussian
+    of `sigma` pixels (the sampler's edge normals are this gradient, normalised)."""
+    from scipy.ndimage import gaussian_filter
+
+    return np.stack(np.gradient(gaussian_filter(np.asarray(depth, np.float64), sigma)))
+
+
+def jaw_contact_angles(depth: np.ndarray, intr: np.ndarray, grasps: ImageGrasps,
+                       max_width: float, gradient: np.ndarray | None = None) -> np.ndarray:
+    """(n,) degrees: for each image grasp, the larger of the angles at which its two jaws meet
+    the object, as the depth image shows it.
+
+    Each jaw closes at the grasp's depth along its axis, from half the gripper's opening
+    (`max_width` metres, in pixels at that depth) towards the centre, and meets the first pixel
+    nearer the camera than the grasp's depth. The surface's outward normal there is the
+    image-plane depth gradient (`depth_gradient`, pointing away from the object's top), and the
+    angle is the one between it and the direction the jaw comes from: 0 when the jaw meets the
+    surface square on, above atan(friction) when a jaw of that friction slips. A jaw that meets
+    nothing, or a surface without a gradient, counts as 90."""
+    n = len(grasps)
+    if n == 0:
+        return np.zeros(0)
+    grad = depth_gradient(depth) if gradient is None else gradient
+    height, width = depth.shape
+    half = 0.5 * max_width * float(intr[0]) / np.maximum(grasps.depths, 1e-6)
+    steps = np.arange(int(np.ceil(half.max())) + 1)
+    axis = np.stack([np.sin(grasps.angles), np.cos(grasps.angles)], 1)  # (row, col)
+    worst = np.zeros(n)
+    rows = np.arange(n)
+    for sign in (1.0, -1.0):
+        points = grasps.centers[:, None, :] + sign * steps[None, :, None] * axis[:, None, :]
+        r = np.clip(np.rint(points[..., 0]).astype(int), 0, height - 1)
+        c = np.clip(np.rint(points[..., 1]).astype(int), 0, width - 1)
+        z = depth[r, c]
+        solid = (z > 0) & (z < grasps.depths[:, None]) & (steps[None, :] <= half[:, None])
+        met = solid.any(axis=1)
+        first = len(steps) - 1 - np.argmax(solid[:, ::-1], axis=1)  # the outermost solid pixel
+        rr, cc = r[rows, first], c[rows, first]
+        normal = np.stack([grad[0][rr, cc], grad[1][rr, cc]], 1)
+        length = np.linalg.norm(normal, axis=1)
+        cos = np.einsum("ij,ij->i", normal, sign * axis) / np.maximum(length, 1e-300)
+        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        worst = np.maximum(worst, np.where(met & (length > 0), angle, 90.0))
+    return worst
+
+
 def rerank_inputs(score: np.ndarray, centroid_distance: np.ndarray,
-                  axis_alignment: np.ndarray, depth_offset: np.ndarray) -> np.ndarray:
-    """(n, len(INPUTS)): the score's logit, the two cues, the depth offset below the surface in
-    cm, and 1. A cue that is NaN (no object pixels) is taken as 0."""
+                  axis_alignment: np.ndarray, depth_offset: np.ndarray,
+                  contact_angle: np.ndarray | None = None,
+                  inputs: tuple[str, ...] = INPUTS) -> np.ndarray:
+    """(n, len(inputs)), the columns of `inputs` (names of INPUTS): the score's logit, the two
+    cues, the depth offset below the surface in cm, the jaws' contact angle in tens of degrees
+    (`jaw_contact_angles`, capped at CONTACT_ANGLE_CAP; needed only when `inputs` name it), and
+    1. A cue that is NaN (no object pixels) is taken as 0."""
     p = np.clip(np.asarray(score, float), LOGIT_CLIP, 1 - LOGIT_CLIP)
-    return np.nan_to_num(np.stack([np.log(p / (1 - p)), centroid_distance, axis_alignment,
-                                   100 * np.asarray(depth_offset, float), np.ones(len(p))], 1))
+    columns = {"logit": np.log(p / (1 - p)), "centroid_distance": centroid_distance,
+               "axis_alignment": axis_alignment,
+               "depth_offset_cm": 100 * np.asarray(depth_offset, float), "bias": np.ones(len(p))}
+    if "contact_angle_10deg" in inputs:
+        if contact_angle is None:
+            raise ValueError("rerank_inputs: the inputs weigh the contact angle; pass it.")
+        columns["contact_angle_10deg"] = np.minimum(contact_angle, CONTACT_ANGLE_CAP) / 10
+    return np.nan_to_num(np.stack([columns[name] for name in inputs], 1))
 
 
 def fit_logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-3) -> np.ndarray:
@@ -140,17 +203,19 @@ def model_runs(model) -> list[Path]:
 
 @dataclass(frozen=True)
 class Reranker:
-    """The weights of INPUTS (a rerank file's), for the run whose best.pt has `digest`."""
+    """The weights of `inputs` (names of INPUTS; a rerank file's), for the run whose best.pt has
+    `digest`."""
 
     weights: np.ndarray
     digest: str
     run: str
+    inputs: tuple[str, ...] = INPUTS
 
     def logits(self, inputs: np.ndarray) -> np.ndarray:
         return inputs @ self.weights
 
     def to_dict(self) -> dict:
-        return {"inputs": list(INPUTS), "weights": [float(w) for w in self.weights],
+        return {"inputs": list(self.inputs), "weights": [float(w) for w in self.weights],
                 "checkpoint_sha256": self.digest, "run": self.run}
 
 
@@ -172,10 +237,12 @@ def load_reranker(path: str | Path, runs: list[Path]) -> Reranker:
     except json.JSONDecodeError as exc:
         raise RerankError(f"plan.rerank {path}: not JSON ({exc}); give a file written by "
                           "benchmarks/plan_candidates.py --fit-rerank.") from None
-    if not isinstance(data, dict) or tuple(data.get("inputs", ())) != INPUTS \
-            or len(data.get("weights", ())) != len(INPUTS):
-        raise RerankError(f"plan.rerank {path}: its inputs are not {', '.join(INPUTS)}; fit it "
-                          "again with this version's benchmarks/plan_candidates.py --fit-rerank.")
+    inputs = tuple(data.get("inputs", ())) if isinstance(data, dict) else ()
+    if not {"logit", "bias"} <= set(inputs) or not set(inputs) <= set(INPUTS) \
+            or len(set(inputs)) != len(inputs) or len(data.get("weights", ())) != len(inputs):
+        raise RerankError(f"plan.rerank {path}: its inputs are not logit and bias with some of "
+                          f"{', '.join(INPUTS[1:-1])}, one weight each; fit it again with "
+                          "benchmarks/plan_candidates.py --fit-rerank.")
     mtimes = tuple((Path(run) / "best.pt").stat().st_mtime for run in runs)
     if data.get("checkpoint_sha256") != _digest(tuple(map(str, runs)), mtimes):
         model = ",".join(map(str, runs))
@@ -183,19 +250,27 @@ def load_reranker(path: str | Path, runs: list[Path]) -> Reranker:
                           f"for --model {model}; fit one for this model (benchmarks/"
                           "plan_candidates.py --model RUN --fit-rerank FILE).")
     return Reranker(np.asarray(data["weights"], float), data["checkpoint_sha256"],
-                    str(data.get("run")))
+                    str(data.get("run")), inputs)
 
 
 class RerankScore:
     """`score` (the network's P(robust)) turned into the reranker's P(success) on one image:
-    logistic(w . rerank_inputs) with the cues of the object's pixels (`mask`) and the depth
-    offset of each grasp below the surface at its centre (`depth_window` pixels around it)."""
+    logistic(w . rerank_inputs) with the cues of the object's pixels (`mask`), the depth offset
+    of each grasp below the surface at its centre (`depth_window` pixels around it) and, where
+    the file weighs it, the jaws' contact angle (`intr`, the gripper's `max_width`)."""
 
     def __init__(self, score: Callable[[ImageGrasps], np.ndarray], reranker: Reranker,
-                 depth: np.ndarray, mask: np.ndarray, depth_window: int):
+                 depth: np.ndarray, mask: np.ndarray, depth_window: int,
+                 intr: np.ndarray | None = None, max_width: float = 0.0):
         self.score, self.reranker = score, reranker
         self.depth, self.depth_window = depth, depth_window
         self.shape = mask_shape(mask)  # once an image: the policies score it several times
+        self.angles = "contact_angle_10deg" in reranker.inputs
+        if self.angles and (intr is None or max_width <= 0):
+            raise ValueError("RerankScore: the reranker weighs the contact angle; give intr "
+                             "and max_width.")
+        self.intr, self.max_width = intr, max_width
+        self.gradient = depth_gradient(depth) if self.angles else None
 
     def __call__(self, grasps: ImageGrasps) -> np.ndarray:
         p = self.score(grasps)
@@ -203,13 +278,16 @@ class RerankScore:
             return np.zeros(0)
         cues = image_cues(self.shape, grasps.centers, grasps.angles)
         offset = grasps.depths - surface_depth(self.depth, grasps.centers, self.depth_window)
+        angle = (jaw_contact_angles(self.depth, self.intr, grasps, self.max_width, self.gradient)
+                 if self.angles else None)
         z = self.reranker.logits(rerank_inputs(p, cues["centroid_distance"],
-                                               cues["axis_alignment"], offset))
+                                               cues["axis_alignment"], offset, angle,
+                                               self.reranker.inputs))
         return 1 / (1 + np.exp(-z))
 
 
-def rerank_score(score, path: str, model, depth: np.ndarray, segmask: np.ndarray | None,
-                 depth_window: int):
+def rerank_score(score, path: str, model, depth: np.ndarray, intr: np.ndarray,
+                 segmask: np.ndarray | None, depth_window: int):
     """`score` as the policy should use it: unchanged when `path` (plan.rerank) is "", else behind
     the rerank file's second stage for the PlanningModel `model`, on the mask given or the one
     `table_mask` finds."""
@@ -217,4 +295,4 @@ def rerank_score(score, path: str, model, depth: np.ndarray, segmask: np.ndarray
         return score
     reranker = load_reranker(path, model_runs(model))
     mask = segmask.astype(bool) if segmask is not None else table_mask(depth)
-    return RerankScore(score, reranker, depth, mask, depth_window)
+    return RerankScore(score, reranker, depth, mask, depth_window, intr, model.max_width)

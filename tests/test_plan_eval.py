@@ -468,7 +468,8 @@ def test_a_fitted_reranker_picks_rank50s_grasp_by_its_weights(run, meshes, scene
         r = json.loads(line)
         with np.load(out / "trials" / f"{r['trial']:05d}.npz") as t:
             x = rerank_inputs(t["scores"][0][:50], t["centroid_distance"][:50],
-                              t["axis_alignment"][:50], t["depth_offset"][:50])
+                              t["axis_alignment"][:50], t["depth_offset"][:50],
+                              t["contact_angle"][:50])
             best = int(np.argmax(x @ weights))
             np.testing.assert_allclose(t["centers"][best], r["center"])
             assert r["predicted"] == pytest.approx(1 / (1 + np.exp(-x[best] @ weights)), rel=1e-4)

@@ -14,7 +14,8 @@ from plan.config import PlanConfig, load_plan_config
 from plan.grasps import ImageGrasps
 from plan.policy import plan_grasp
 from plan.rerank import (INPUTS, Reranker, RerankError, RerankScore, checkpoint_digest,
-                         fit_logistic, image_cues, load_reranker, rerank_inputs, table_mask)
+                         fit_logistic, image_cues, jaw_contact_angles, load_reranker,
+                         rerank_inputs, table_mask)
 
 GRIPPER = GripperConfig()
 
@@ -53,10 +54,37 @@ def test_image_cues_of_a_rectangle():
     np.testing.assert_allclose(cues["axis_alignment"], [1.0, 0.0, 0.0], atol=1e-9)
     empty = image_cues(np.zeros((10, 10), bool), centers, np.zeros(3))
     assert np.isnan(empty["centroid_distance"]).all()
-    # a cue the mask cannot give enters the ranker as 0
+    # a cue the mask cannot give enters the ranker as 0; the contact angle enters in tens of
+    # degrees, capped at 45
     x = rerank_inputs(np.full(3, 0.5), empty["centroid_distance"], empty["axis_alignment"],
-                      np.full(3, 0.01))
+                      np.full(3, 0.01), np.array([0.0, 30.0, 90.0]))
+    np.testing.assert_allclose(x, [[0.0, 0.0, 0.0, 1.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1.0, 3.0, 1.0],
+                                   [0.0, 0.0, 0.0, 1.0, 4.5, 1.0]])
+    older = ("logit", "centroid_distance", "axis_alignment", "depth_offset_cm", "bias")
+    x = rerank_inputs(np.full(3, 0.5), empty["centroid_distance"], empty["axis_alignment"],
+                      np.full(3, 0.01), inputs=older)
     np.testing.assert_allclose(x, [[0.0, 0.0, 0.0, 1.0, 1.0]] * 3)
+    with pytest.raises(ValueError, match="contact angle"):
+        rerank_inputs(np.full(3, 0.5), centers[:, 0], centers[:, 0], np.full(3, 0.01))
+
+
+def test_the_jaws_contact_angle_on_a_bar():
+    """A bar 20 pixels wide and 2.5 cm tall on a table: jaws closing across it square on meet
+    its sides at 0 degrees, jaws turned by 30 degrees at 30, whichever way the grasp points;
+    jaws over the bare table meet nothing (90)."""
+    depth = np.full((200, 300), 0.70)
+    depth[90:110, 50:250] = 0.675  # rows 90-109: the bar's sides face +-rows
+    intr = np.array([525.0, 525.0, 150.0, 100.0])
+    # max_width 0.05 m: half the opening is 0.025 * 525 / 0.69 = 19 pixels at the grasp's depth
+    centers = np.array([[99.5, 150.0]] * 4 + [[30.0, 150.0]])
+    across = np.pi / 2  # the sampler's angles: axis (sin, cos) in (row, col)
+    angles = np.array([across, -across, across - np.radians(30), across + np.radians(30), across])
+    grasps = ImageGrasps.make(centers, angles, np.full(5, 0.69))
+    angle = jaw_contact_angles(depth, intr, grasps, 0.05)
+    np.testing.assert_allclose(angle, [0.0, 0.0, 30.0, 30.0, 90.0], atol=1.0)
+    # jaws closing above the bar's top (nearer the camera than it) meet nothing
+    too_deep = ImageGrasps.make(centers[:1], angles[:1], [0.66])
+    assert jaw_contact_angles(depth, intr, too_deep, 0.05)[0] == 90.0
 
 
 def test_the_logistic_fit_recovers_known_weights():
@@ -87,9 +115,17 @@ def test_a_rerank_file_serves_the_network_it_was_fitted_for_only(tmp_path):
     with pytest.raises(RerankError, match="not for --model"):
         load_reranker(path, [a, b])  # an ensemble is another network
     bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps({"inputs": ["logit", "bias"], "weights": [1.0, 0.0]}))
-    with pytest.raises(RerankError, match="inputs"):
-        load_reranker(bad, [a])
+    for inputs, weights in ((["logit", "colour", "bias"], [1.0, 0.0, 0.0]),
+                            (["centroid_distance", "bias"], [1.0, 0.0]),
+                            (["logit", "bias"], [1.0])):
+        bad.write_text(json.dumps({"inputs": inputs, "weights": weights}))
+        with pytest.raises(RerankError, match="inputs"):
+            load_reranker(bad, [a])
+    # a file fitted before the contact angle existed is served with the inputs it names
+    older = ("logit", "centroid_distance", "axis_alignment", "depth_offset_cm", "bias")
+    path.write_text(json.dumps(Reranker(np.arange(5.0), checkpoint_digest([a]), str(a),
+                                        older).to_dict()))
+    assert load_reranker(path, [a]).inputs == older
     with pytest.raises(RerankError, match="no such file"):
         load_reranker(tmp_path / "missing.json", [a])
     # the config key takes the file's path
@@ -110,7 +146,8 @@ def test_a_policy_behind_the_reranker_follows_its_cues():
     weights = np.zeros(len(INPUTS))
     weights[INPUTS.index("logit")] = 1.0
     weights[INPUTS.index("centroid_distance")] = -20.0
-    score = RerankScore(flat, Reranker(weights, "", ""), depth, table_mask(depth), 1)
+    score = RerankScore(flat, Reranker(weights, "", ""), depth, table_mask(depth), 1, intr,
+                        GRIPPER.max_width)
     plan = plan_grasp(depth, intr, score, PlanConfig(free_space=False), GRIPPER.max_width,
                       np.random.default_rng(0), policy="rank")
     candidates = ImageGrasps.concat(seen)
