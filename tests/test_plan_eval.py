@@ -413,6 +413,21 @@ def test_candidate_tables_hold_rank50s_candidates_and_pick(run, meshes, tmp_path
     del stored["config"]["plan"]["rerank"]
     (out / "settings.json").write_text(json.dumps(stored))
     assert candidates.main(["--model", f"{run},{copy}", *args[2:]]) == 0
+    # a table written before the contact angle existed gets it, without judging it again
+    from plan.rerank import jaw_contact_angles
+
+    name = sorted(before)[0]
+    with np.load(out / "trials" / name) as t:
+        older = {k: t[k] for k in t.files if k != "contact_angle"}
+    np.savez(out / "trials" / name, **older)
+    assert candidates.main(["--model", f"{run},{copy}", *args[2:]]) == 0
+    with np.load(out / "trials" / name) as t:
+        scene = trial_scene(int(t["trial"]), objects, model, 0)
+        grasps = ImageGrasps.make(t["centers"], t["angles"], t["depths"])
+        np.testing.assert_allclose(t["contact_angle"], jaw_contact_angles(
+            scene.depth, scene.intr, grasps, model.max_width))
+        assert ((t["contact_angle"] >= 0) & (t["contact_angle"] <= 90)).all()
+        np.testing.assert_array_equal(t["robust_quality"], older["robust_quality"])
 
 
 def test_candidate_report_on_known_tables():
