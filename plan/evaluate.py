@@ -34,7 +34,7 @@ from plan.config import EvalConfig
 from plan.grasps import ImageGrasps, lift_grasps, sample_image_grasps
 from plan.model import PlanningModel
 from plan.policy import POLICIES, NoGraspFound, plan_grasp
-from plan.rerank import rerank_score
+from plan.rerank import load_reranker, model_runs, rerank_score
 
 TRIALS_NAME = "trials.jsonl"
 ORACLE = "oracle"  # plan eval only: the candidate of best analytic robust quality
@@ -331,13 +331,19 @@ def evaluate_policies(model: PlanningModel, meshes: str | Path, trials: int, pol
     out.mkdir(parents=True, exist_ok=True)
     settings = {"model": model.name, "meshes": str(meshes), "policies": policies,
                 "config": config.to_dict(), "objects": [o.name for o in objects]}
+    if config.plan.rerank:  # the file's weights: a file fitted again is another second stage
+        settings["rerank_weights"] = load_reranker(config.plan.rerank,
+                                                   model_runs(model)).to_dict()
     settings_path = out / "settings.json"
     trials_path = out / TRIALS_NAME
-    if settings_path.is_file() and with_new_defaults(json.loads(settings_path.read_text()),
-                                                      settings) != settings:
-        raise EvalError(f"--out {out} holds an evaluation with other settings (model, meshes, "
-                        "policies or config); use a new --out folder, or the same arguments "
-                        "to resume it.")
+    if settings_path.is_file():
+        stored = with_new_defaults(json.loads(settings_path.read_text()), settings)
+        if "rerank_weights" in settings:  # written before the weights were recorded
+            stored.setdefault("rerank_weights", settings["rerank_weights"])
+        if stored != settings:
+            raise EvalError(f"--out {out} holds an evaluation with other settings (model, "
+                            "meshes, policies, config or the rerank file's weights); use a new "
+                            "--out folder, or the same arguments to resume it.")
     settings_path.write_text(json.dumps(settings, indent=2))
     records = []
     if trials_path.is_file():

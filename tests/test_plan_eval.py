@@ -476,9 +476,10 @@ def test_a_fitted_reranker_picks_rank50s_grasp_by_its_weights(run, meshes, scene
     assert fitted["inputs"] == list(INPUTS) and fitted["candidates"] > 0
     weights = np.array(fitted["weights"])
     evaluated = tmp_path / "eval"
-    assert plan_main(["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "4",
-                      "--policy", "rank50", "--out", str(evaluated), "--quality-samples", "10",
-                      "--no-free-space", "--rerank", str(rerank), "--config", str(config)]) == 0
+    evaluate = ["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "4",
+                "--policy", "rank50", "--out", str(evaluated), "--quality-samples", "10",
+                "--no-free-space", "--rerank", str(rerank), "--config", str(config)]
+    assert plan_main(evaluate) == 0
     for line in (evaluated / "trials.jsonl").read_text().splitlines():
         r = json.loads(line)
         with np.load(out / "trials" / f"{r['trial']:05d}.npz") as t:
@@ -489,6 +490,14 @@ def test_a_fitted_reranker_picks_rank50s_grasp_by_its_weights(run, meshes, scene
             np.testing.assert_allclose(t["centers"][best], r["center"])
             assert r["predicted"] == pytest.approx(1 / (1 + np.exp(-x[best] @ weights)), rel=1e-4)
     capsys.readouterr()
+    # the same file resumes; the file fitted again to other weights is another second stage
+    assert plan_main(evaluate) == 0
+    fitted["weights"][0] += 0.5
+    rerank.write_text(json.dumps(fitted))
+    capsys.readouterr()
+    assert plan_main(evaluate) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "rerank file's weights" in err and "--out" in err
     other = tmp_path / "other"
     other.mkdir()
     for name in ("config.json", "normalisation.json", "split.json"):
