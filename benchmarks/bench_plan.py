@@ -1,7 +1,7 @@
 """Planning speed: seconds per `cem` and per `fast` plan and GQ-CNN evaluations per second.
 
 Run: .venv/bin/python benchmarks/bench_plan.py [--scenes 5] [--model runs/RUN] [--rounds 3]
-     [--archs gqcnn2,gqcnn2+pool,improved] [--paths eager,bf16,...]
+     [--archs gqcnn2,gqcnn2+pool,improved] [--paths eager,bf16,...] [--rerank FILE.json]
 Renders --scenes bundled meshes resting on the table from datagen cameras (600x600), then per
 architecture (untrained weights: speed does not depend on them; --model adds that run's network)
 prints network evaluations/s (crop + forward, batches of 256) and, for each planner, the median
@@ -11,7 +11,10 @@ seconds of a full plan with its split into crops, network and the rest (sampler,
 - fast: the `fast` policy (100 seeds + 2 x 50 draws, draws kept on the object's mask, the best
   of all scored) with its inference path (config fast_inference, "auto"), given the mask;
 - cem+free, fast+free: the same with `free_space: true` (the depth image's free-space check
-  before the network; its time is in "rest").
+  before the network; its time is in "rest");
+- cem+free+rerank, fast+free+rerank (with --model and --rerank FILE, a second stage fitted for
+  that run): the same behind the second stage (plan/rerank.py: the mask's cues and the jaws'
+  contact angles, in "rest").
 --paths adds the `fast` policy with each of those inference paths (plan/inference.py), for
 the table of paths x networks. The planners take turns on each scene, --rounds times (the median over scenes and rounds), so a
 change in the machine's load reaches both alike and their ratio holds on any machine.
@@ -36,6 +39,7 @@ from plan.config import PlanConfig
 from plan.grasps import sample_image_grasps
 from plan.model import PlanningModel, load_planning_model
 from plan.policy import POLICIES, plan_grasp
+from plan.rerank import RerankScore, load_reranker, model_runs, table_mask
 from train.models import build_model
 
 MESHES = ("duck.obj", "bunny.obj", "mug.obj", "random_003.obj", "can.stl", "jenga.obj",
@@ -86,7 +90,11 @@ def main():
     parser.add_argument("--model", help="also time this run's network")
     parser.add_argument("--archs", default="gqcnn2,gqcnn2+pool,improved")
     parser.add_argument("--paths", default="", help="also time fast with these inference paths")
+    parser.add_argument("--rerank", help="with --model: also time cem and fast behind this "
+                                         "second stage (fitted for that run)")
     args = parser.parse_args()
+    if args.rerank and not args.model:
+        parser.error("--rerank FILE: give the --model RUN it was fitted for.")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     config = PlanConfig()
     views = scenes(args.scenes)
@@ -111,6 +119,11 @@ def main():
                 "cem+free": ("cem", None, False, True), "fast+free": ("fast", fast_path, True, True)}
     for path in filter(None, args.paths.split(",")):
         planners[f"fast:{path}"] = ("fast", path, True, False)
+    reranker = None
+    if args.rerank:
+        reranker = load_reranker(args.rerank, model_runs(models[f"run {args.model}"]))
+        planners["cem+free+rerank"] = ("cem", None, False, True)
+        planners["fast+free+rerank"] = ("fast", fast_path, True, True)
     for name, model in models.items():
         rates = {}
         for planner, (_, inference, _, _) in planners.items():
@@ -126,15 +139,26 @@ def main():
             for d, k, mask in views:
                 for planner, (policy, inference, masked, free) in planners.items():
                     clock = {"crops": 0.0, "network": 0.0}
-                    plan = plan_grasp(d, k, timed_score(model, d, k, clock, inference),
+                    score = timed_score(model, d, k, clock, inference)
+                    setup = 0.0
+                    if planner.endswith("+rerank"):
+                        if not name.startswith("run "):
+                            continue  # the file serves its own run's network only
+                        t = time.perf_counter()  # the mask's fit and the gradient: the plan's
+                        score = RerankScore(score, reranker, d, mask if masked else table_mask(d),
+                                            config.sampler.depth_window, k, model.max_width)
+                        setup = time.perf_counter() - t
+                    plan = plan_grasp(d, k, score,
                                       replace(config, free_space=free), 0.05, np.random.default_rng(0),
                                       mask if masked else None, policy=policy,
                                       gripper=model.build.gripper,
                                       clearance=model.build.grasps.table_clearance)
-                    rows[planner].append((plan.seconds, plan.evaluations, clock["network"],
+                    rows[planner].append((plan.seconds + setup, plan.evaluations, clock["network"],
                                           clock["crops"]))
         cem_median = np.median([r[0] for r in rows["cem"]])
         for planner, (_, inference, _, _) in planners.items():
+            if not rows[planner]:
+                continue
             seconds, evals, net, crops = (np.array(c) for c in zip(*rows[planner]))
             path = (model.inference(inference).path if inference not in (None, "eager")
                     else "eager (as loaded)")
