@@ -3,7 +3,9 @@
 # planner's own candidates from the study's 1,161 training objects (`datagen build --on-policy`,
 # nine image-sampled candidates to one mesh-sampled grasp), beside the same network trained on
 # mesh-sampled grasps of about as many rows, both on the object split for 4 epochs; each with
-# its second stage (`--rerank`) fitted on 60 training objects' candidates; then `plan eval` of
+# its second stage (`--rerank`: the network's logit, the grasp's place on the object and the
+# angle its jaws meet it at) fitted once on 60 training objects' candidates (a rerun keeps the
+# file, so an evaluation behind it resumes with the same weights); then `plan eval` of
 # both, with and without it, on the 60 held-out objects, 4 trials each, with cem, fast, rank50,
 # random and oracle, the paired comparisons and the table of them all (OUT/table.md).
 #   bash scripts/planner_measure.sh STUDY_WORK OUT
@@ -80,6 +82,7 @@ while read -r f; do
   ln -sf "$work/meshes/train/$f" "$out/train-subset/$f"
 done
 for name in onpolicy mesh; do
+  [ -f "$out/rerank-$name.json" ] && continue  # fitted once: refitting would change the weights
   python benchmarks/plan_candidates.py --model "$out/run-onpolicy,$out/run-mesh" \
     --meshes "$out/train-subset" --trials "$rerank_trials" --out "$out/candidates" \
     --training-meshes --fit-rerank "$out/rerank-$name.json" --fit-for "$out/run-$name"
