@@ -23,8 +23,9 @@ mean, when several are given):
   plans, not on its test rows);
 - what the image alone says of a grasp's place on the object (`image_features`: distance from
   the object's centroid, jaw axis against its major axis, the angle at which the jaws meet the
-  surface), the success of collision-free candidates by it, and whether a second-stage ranker on the score and those cues, fitted on
-  half of the objects, picks better on the other half (`rerank`).
+  surface), the success of collision-free candidates by it, and whether a second-stage ranker
+  on the score and those cues, fitted on half of the objects, picks better on the other half
+  (`rerank`).
 
     python benchmarks/plan_candidates.py --model RUN[,RUN...] --meshes HELDOUT --trials 180 \\
         --out DIR [--candidates 250] [--samples 100] [--config eval.yaml]
