@@ -490,7 +490,13 @@ def test_a_fitted_reranker_picks_rank50s_grasp_by_its_weights(run, meshes, scene
             np.testing.assert_allclose(t["centers"][best], r["center"])
             assert r["predicted"] == pytest.approx(1 / (1 + np.exp(-x[best] @ weights)), rel=1e-4)
     capsys.readouterr()
-    # the same file resumes; the file fitted again to other weights is another second stage
+    # the same file resumes, also an evaluation written before the weights were recorded; the
+    # file fitted again to other weights is another second stage
+    assert plan_main(evaluate) == 0
+    stored = json.loads((evaluated / "settings.json").read_text())
+    assert stored["rerank_weights"]["weights"] == fitted["weights"]
+    del stored["rerank_weights"]
+    (evaluated / "settings.json").write_text(json.dumps(stored))
     assert plan_main(evaluate) == 0
     fitted["weights"][0] += 0.5
     rerank.write_text(json.dumps(fitted))
