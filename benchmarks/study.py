@@ -639,13 +639,12 @@ def import_ledger(study: Study) -> list[str]:
     return taken
 
 
-def check_build_against_ledger(study: Study, name: str) -> None:
-    """A dataset made again here should hold the ledger's rows; say so where it does not."""
-    mine = json.loads(step_file(study, name).read_text())["result"]
-    path = study.ledger / "steps" / f"{name}.json"
-    if not path.is_file():
+def check_build_against_ledger(study: Study, name: str, theirs: dict | None) -> None:
+    """A dataset made again here should hold the ledger's rows (`theirs`: the ledger's copy of
+    the step, read before this machine's result replaced it); say so where it does not."""
+    if theirs is None:
         return
-    theirs = json.loads(path.read_text())
+    mine = json.loads(step_file(study, name).read_text())["result"]
     keys = ("datapoints", "positives")
     a = {k: mine["totals"].get(k) for k in keys}
     b = {k: theirs["result"]["totals"].get(k) for k in keys}
@@ -670,11 +669,13 @@ def run_study(study: Study, max_steps: int | None = None) -> int:
         assert not missing, f"{step.name} needs {missing}"  # the list is in dependency order
         left = sum(s.estimate_s for s in todo)
         print(f"[study] {step.name} ({len(todo)} steps left, ~{left / 3600:.2f} h)", flush=True)
+        held = study.ledger / "steps" / f"{step.name}.json" if study.ledger else None
+        theirs = json.loads(held.read_text()) if held and held.is_file() else None
         start = time.perf_counter()
         result = step.action()
-        write_step(study, step.name, result, time.perf_counter() - start)
-        if study.ledger and step.kind == "build":
-            check_build_against_ledger(study, step.name)
+        write_step(study, step.name, result, time.perf_counter() - start)  # replaces `held`
+        if step.kind == "build":
+            check_build_against_ledger(study, step.name, theirs)
         if study.ledger and step.kind == "report":
             copy_report_to_ledger(study)
         ran += 1

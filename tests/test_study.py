@@ -111,7 +111,13 @@ def test_a_study_goes_on_from_its_ledger_on_an_empty_work_folder(finished, tmp_p
     assert "holds claims 8, 9" in partial  # claim 5 waits for the lost plan
     report = json.loads((work / "study.json").read_text())
     assert report["complete_claims"] == ["8", "9"] and set(report["tables"]) == {"8", "9"}
-    _study(work, "--ledger", str(ledger))  # makes the meshes and data again, trains one run
+    # a ledger whose dataset held one row more than the one made here: the build says so
+    build = next((ledger / "steps").glob("build-*.json"))
+    held = json.loads(build.read_text())
+    held["result"]["totals"]["datapoints"] += 1
+    build.write_text(json.dumps(held))
+    went_on = _study(work, "--ledger", str(ledger)).stdout  # makes the meshes and data again,
+    assert f"note: {build.stem} here holds" in went_on  # trains one run
     assert (json.loads((work / "study.json").read_text())
             == json.loads((finished / "study.json").read_text()))
     assert (json.loads((ledger / "study.json").read_text())
