@@ -269,7 +269,8 @@ def _evaluate_run(study: Study, run: RunSpec, steps: int) -> dict:
     spec = {"data": run.data.name, "arch": run.arch, "aug": run.aug, "split": run.split,
             "seed": run.seed, "train_share": run.train_share,
             "score_labels": run.score_labels.name if run.score_labels else None}
-    return {"run": run.name, "spec": spec, "steps": steps,
+    precision = json.loads((out / "config.json").read_text()).get("precision", "fp32")
+    return {"run": run.name, "spec": spec, "steps": steps, "precision": precision,
             "max_train_ids": split.get("max_train_ids", 0),
             "rows": {side: int(len(rows)) for side, rows in sides.items()}, "objects": objects,
             "epochs": steps * study.budget.batch / max(len(sides["train"]), 1),

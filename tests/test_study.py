@@ -47,6 +47,8 @@ def test_the_study_runs_every_step_and_writes_its_json(finished):
     fixed = report["runs"]["improved-none-object-g8-i1-px32-fixed25-s0"]
     assert fixed["spec"]["score_labels"] == "g8-i1-px32-default"
     assert [row["train_labels"] for row in report["tables"]["8"]] == ["fixed25", "default"]
+    # every run records the precision it trained in (bf16 where the CPU runs it natively)
+    assert {r["precision"] for r in report["runs"].values()} <= {"fp32", "bf16"}
     # every run records ECE before and after temperature scaling on both sides
     for row in report["calibration"]:
         assert {"val_ece", "val_ece_T", "val_ece_T_held_out", "test_ece", "test_ece_T",
