@@ -460,12 +460,29 @@ def study_steps(study: Study) -> list[Step]:
                                                       b.planner_policies, tag="planner"),
                               trained, extra=True, like=f"planner-{run.arch}-{run.data.px}"))
     # Claim 9's runs and plans first (the planner's measure is wanted soonest), then the first
-    # seed of every other run, then the second seed of each, and so on: a study stopped part
-    # way has a first reading of every claim before it repeats any. The sort is stable and a
-    # plan has its run's seed, so every step still follows the steps it needs.
+    # seed of every other 32 px run, so that a study stopped part way has a first reading of
+    # every claim before it repeats any; then the later seeds claim by claim in the order of
+    # `design` (the paper's claims 1 to 3, then 8 and 6), so that whole claims, with their
+    # verdicts, come one after another rather than all at the end; claim 7's 64 px runs last
+    # (each costs about seven 32 px runs). Claims 1 to 3's second seeds so still come before
+    # those of claims 6 to 8 (decide_seeds waits for them). The sort is stable and a plan has
+    # its run's key, so every step still follows the steps it needs.
     first = {f"{kind}-{r.name}" for r in planners for kind in ("train", "planner")}
-    steps.sort(key=lambda step: (step.kind in ("train", "plan") and step.name not in first,
-                                 seed_rank.get(step.name, 0)))
+    claim_rank = {}
+    for i, cell in enumerate(cells):
+        for run in cell.runs:
+            for kind in ("train", "plan", "planner"):
+                claim_rank.setdefault(f"{kind}-{run.name}", i)
+    wide = {f"{kind}-{r.name}" for r in runs if r.data.px > 32 for kind in ("train", "plan")}
+
+    def order(step: Step) -> tuple:
+        if step.kind not in ("train", "plan") or step.name in first:
+            return (0,)
+        seed = seed_rank.get(step.name, 0)
+        return (1, step.name in wide, seed > 0, claim_rank.get(step.name, 0) if seed else 0,
+                seed)
+
+    steps.sort(key=order)
     steps.append(Step("report", "report", 30, lambda: report_step(study, cells, models),
                       tuple(s.name for s in steps)))
     return estimated_from_ledger(study, steps)

@@ -135,11 +135,19 @@ def test_plans_and_refusals(tmp_path):
     # the cpu budget is sized by its data, not by a machine's rates: 4 epochs a run, 3 trials
     assert "4.0 epochs of the main dataset's training side" in plan.stdout
     assert "3 plan eval trials per held-out object" in plan.stdout
-    # the first seed of every run before any second seed, each plan after its run
+    # the first seed of every 32 px run before any second seed; then claim 1's later seeds
+    # (its last run GQ-CNN 2.0's or the Improved one's, object split, seed 2) before claim 2's
+    # and 3's; the 64 px runs last; each plan after its run
     listed = [line.split()[0] for line in plan.stdout.splitlines()
               if line.strip().startswith(("train-", "plan-"))]
-    seeds = [name.rsplit("-s", 1)[1] for name in listed]
-    assert seeds == sorted(seeds) and {"0", "1", "2"} <= set(seeds)
+    narrow = [name for name in listed if "-px64-" not in name]
+    assert listed[len(narrow):] == [n for n in listed if "-px64-" in n] and len(narrow) < len(listed)
+    seeds = [name.rsplit("-s", 1)[1] for name in narrow]
+    assert {"0", "1", "2"} <= set(seeds) and seeds.index("1") > max(
+        i for i, s in enumerate(seeds) if s == "0")
+    claim_1_done = listed.index("train-improved-none-object-g12-i1-px32-default-s2")
+    assert claim_1_done < listed.index("train-improved-all-image-g12-i1-px32-default-s1")
+    assert claim_1_done < listed.index("train-improved-sym+mult-image-g12-i1-px32-default-s1")
     for i, name in enumerate(listed):
         if name.startswith("plan-"):
             assert "train-" + name[len("plan-"):] in listed[:i]
