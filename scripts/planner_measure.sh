@@ -17,7 +17,8 @@
 # Environment (smaller values make a quick trial of the script itself): GRASPS (12), IMAGES (1),
 # MESH_GRASPS (48), MESH_IMAGES (2), EPOCHS (4), TRIALS (240), RERANK_OBJECTS (60),
 # RERANK_TRIALS (180), WORKERS (1), BATCH (128), EVERY (222: validations and checkpoints), POLICIES
-# (cem,fast,rank50,random,oracle).
+# (cem,fast,rank50,random,oracle), ARCH (gqcnn2; `improved` trains the Improved GQ-CNN on both
+# datasets instead: give it an OUT of its own, with the datasets linked in to skip their builds).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ $# -ne 2 ]; then
@@ -35,7 +36,7 @@ bash scripts/setup.sh
 export PATH="$PWD/.venv/bin:$PATH"
 grasps=${GRASPS:-12}; images=${IMAGES:-1}
 mesh_grasps=${MESH_GRASPS:-48}; mesh_images=${MESH_IMAGES:-2}
-epochs=${EPOCHS:-4}; trials=${TRIALS:-240}; policies=${POLICIES:-cem,fast,rank50,random,oracle}
+arch=${ARCH:-gqcnn2}; epochs=${EPOCHS:-4}; trials=${TRIALS:-240}; policies=${POLICIES:-cem,fast,rank50,random,oracle}
 rerank_objects=${RERANK_OBJECTS:-60}; rerank_trials=${RERANK_TRIALS:-180}
 workers=${WORKERS:-1}; every=${EVERY:-222}; batch=${BATCH:-128}
 
@@ -46,12 +47,12 @@ datagen build --meshes "$work/meshes/train" --out "$out/mesh" --images-per-pose 
   --grasps-per-object "$mesh_grasps" --quiet
 
 printf '{"eval_every": %d, "checkpoint_every": %d}\n' "$every" "$every" > "$out/every.json"
-fit() {  # fit NAME DATA: GQ-CNN 2.0, object split, seed 0, EPOCHS epochs (or resume it)
+fit() {  # fit NAME DATA: ARCH (GQ-CNN 2.0 by default), object split, seed 0, EPOCHS epochs (or resume it)
   local run=$out/run-$1
   if [ -f "$run/last.pt" ]; then
     train fit --out "$run" --resume
   else
-    train fit --data "$out/$2" --out "$run" --split object --arch gqcnn2 --aug none \
+    train fit --data "$out/$2" --out "$run" --split object --arch "$arch" --aug none \
       --epochs "$epochs" --seed 0 --batch-size "$batch" --workers "$workers" --config "$out/every.json"
   fi
   train eval "$run" --json > "$run/eval.json"
