@@ -471,7 +471,7 @@ def study_steps(study: Study) -> list[Step]:
     claim_rank = {}
     for i, cell in enumerate(cells):
         for run in cell.runs:
-            for kind in ("train", "plan", "planner"):
+            for kind in ("train", "plan"):  # planner steps are all in `first`
                 claim_rank.setdefault(f"{kind}-{run.name}", i)
     wide = {f"{kind}-{r.name}" for r in runs if r.data.px > 32 for kind in ("train", "plan")}
 
