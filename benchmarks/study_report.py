@@ -236,7 +236,10 @@ def _temperature_summary(rows: list[dict]) -> dict | None:
     lowers or raises the test ECE and the test NLL (which it minimises on validation), the mean
     changes, and whether the ECE's change follows the gap between the sides' positive rates or
     the test side's calibration in the large (Spearman's rho; docs/training.md, "When
-    temperature scaling helps": a rate gap is an ECE floor no temperature lowers)."""
+    temperature scaling helps": a rate gap is an ECE floor no temperature lowers); and the same
+    counts by the temperature itself (`by_temperature`: a network that validation finds
+    under-confident, T below TEMPERATURE_BANDS[0], about right, or over-confident, T above
+    TEMPERATURE_BANDS[1])."""
     if not rows:
         return None
     ece = [r["test_ece_T"] - r["test_ece"] for r in rows]
@@ -250,7 +253,24 @@ def _temperature_summary(rows: list[dict]) -> dict | None:
             "ece_change_vs_rate_gap": _rank_correlation(gap, ece),
             "ece_change_vs_test_bias": _rank_correlation(bias, ece),
             "test_ece_above_noise_floor": sum(r["test_ece"] > r["test_ece_noise_floor"]
-                                              for r in rows)}
+                                              for r in rows),
+            "by_temperature": _by_temperature(rows, ece)}
+
+
+TEMPERATURE_BANDS = (0.9, 1.1)
+
+
+def _by_temperature(rows: list[dict], ece: list[float]) -> dict:
+    """The test ECE's change under the validation temperature, by the temperature's band."""
+    low, high = TEMPERATURE_BANDS
+    bands = {f"T < {low}": lambda t: t < low, f"{low} <= T <= {high}": lambda t: low <= t <= high,
+             f"T > {high}": lambda t: t > high}
+    out = {}
+    for band, inside in bands.items():
+        changes = [d for r, d in zip(rows, ece) if inside(r["temperature"])]
+        out[band] = {"runs": len(changes), "ece_lowered": sum(d < 0 for d in changes),
+                     "mean_ece_change": float(np.mean(changes)) if changes else None}
+    return out
 
 
 def _planning(study: Study, models: list) -> list[dict]:

@@ -301,4 +301,13 @@ def test_the_temperature_summary_counts_where_the_validation_temperature_helps_o
     assert (got["runs"], got["ece_lowered"], got["ece_raised"], got["nll_lowered"]) == (3, 2, 1, 2)
     assert abs(got["mean_ece_change"] - 0.0) < 1e-12
     assert got["ece_change_vs_rate_gap"] > 0.8 and got["test_ece_above_noise_floor"] == 3
+    bands = got["by_temperature"]  # every run's T is 1.1: the band that holds it, inclusive
+    assert bands["0.9 <= T <= 1.1"]["runs"] == 3 and bands["0.9 <= T <= 1.1"]["ece_lowered"] == 2
+    assert bands["T > 1.1"] == {"runs": 0, "ece_lowered": 0, "mean_ece_change": None}
+    rows[0]["temperature"], rows[2]["temperature"] = 1.4, 0.8
+    bands = _temperature_summary(rows)["by_temperature"]
+    assert bands["T > 1.1"]["runs"] == 1 and abs(bands["T > 1.1"]["mean_ece_change"] + 0.01) < 1e-12
+    assert bands["T < 0.9"] == {"runs": 1, "ece_lowered": 0,
+                                "mean_ece_change": bands["T < 0.9"]["mean_ece_change"]}
+    assert abs(bands["T < 0.9"]["mean_ece_change"] - 0.02) < 1e-12
     assert _temperature_summary([]) is None
