@@ -96,7 +96,10 @@ def _sizes_figure(path: Path, tables: dict, planning: list[dict], policy: str) -
     if plan:
         ax.plot(*zip(*plan), "s--", label=f"plan eval success ({policy}, seed 0)")
     ax.set_xscale("log")
+    ax.set_xticks(objects, [f"{o:.0f}" for o in objects])  # the runs' own counts, not decades
+    ax.minorticks_off()
     ax.set_xlabel("training objects")
+    ax.set_ylabel("fraction")
     ax.legend(fontsize=7)
     ax.set_title(f"test: {rows[-1]['test_objects'][0]} objects, {rows[-1]['test_rows'][0]} rows",
                  fontsize=8)
