@@ -307,7 +307,6 @@ def test_the_temperature_summary_counts_where_the_validation_temperature_helps_o
     rows[0]["temperature"], rows[2]["temperature"] = 1.4, 0.8
     bands = _temperature_summary(rows)["by_temperature"]
     assert bands["T > 1.1"]["runs"] == 1 and abs(bands["T > 1.1"]["mean_ece_change"] + 0.01) < 1e-12
-    assert bands["T < 0.9"] == {"runs": 1, "ece_lowered": 0,
-                                "mean_ece_change": bands["T < 0.9"]["mean_ece_change"]}
+    assert (bands["T < 0.9"]["runs"], bands["T < 0.9"]["ece_lowered"]) == (1, 0)
     assert abs(bands["T < 0.9"]["mean_ece_change"] - 0.02) < 1e-12
     assert _temperature_summary([]) is None
