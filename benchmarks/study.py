@@ -823,6 +823,17 @@ def main(argv: list[str] | None = None) -> int:
                       if pair else "")
             print(f"  claim {key}: ours {100 * v['ours']:+.1f} points{span}{paper}: "
                   f"{v['verdict']}{paired}")
+        from study_report import _interval
+
+        for key, d in report["differences"].items():  # the rest: claims 6 to 8, the ablation's
+            if key in report["verdicts"]:
+                continue
+            spans = [_interval(x | {"difference": d["difference"]}) if x else None
+                     for x in (d, d.get("paired"))]
+            text = [f" [{100 * a:+.1f}, {100 * b:+.1f}]" if (a, b) != (None, None) else ""
+                    for a, b in (span or (None, None) for span in spans)]
+            print(f"  claim {key}: {100 * d['difference']:+.1f} points{text[0]}"
+                  + (f" (paired by seed{text[1]})" if text[1] else ""))
         late = report["still_learning"]
         print(f"  {late['best_in_last_tenth']} of {late['runs']} runs chose a checkpoint in "
               "their last tenth of steps (still learning when they stopped)")
