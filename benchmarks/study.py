@@ -814,26 +814,23 @@ def main(argv: list[str] | None = None) -> int:
                   f"{test['ece']:.4f} -> {test['calibrated']['ece']:.4f} (T "
                   f"{test['temperature']:.3f}), {test['n']} rows, val acc "
                   f"{run['val']['accuracy']:.4f}")
+        from study_report import intervals
+
+        def span(interval) -> str:
+            return f" [{100 * interval[0]:+.1f}, {100 * interval[1]:+.1f}]" if interval else ""
+
         for key, v in report["verdicts"].items():
             paper = "" if v["paper"] is None else f", paper {100 * v['paper']:+.1f}"
-            span = (f" [{100 * v['interval'][0]:+.1f}, {100 * v['interval'][1]:+.1f}]"
-                    if v["interval"] else "")
             pair = v.get("paired_interval")
-            paired = (f" (paired by seed [{100 * pair[0]:+.1f}, {100 * pair[1]:+.1f}])"
-                      if pair else "")
-            print(f"  claim {key}: ours {100 * v['ours']:+.1f} points{span}{paper}: "
-                  f"{v['verdict']}{paired}")
-        from study_report import _interval
-
+            paired = f" (paired by seed{span(pair)})" if pair else ""
+            print(f"  claim {key}: ours {100 * v['ours']:+.1f} points{span(v['interval'])}"
+                  f"{paper}: {v['verdict']}{paired}")
         for key, d in report["differences"].items():  # the rest: claims 6 to 8, the ablation's
             if key in report["verdicts"]:
                 continue
-            spans = [_interval(x | {"difference": d["difference"]}) if x else None
-                     for x in (d, d.get("paired"))]
-            text = [f" [{100 * a:+.1f}, {100 * b:+.1f}]" if (a, b) != (None, None) else ""
-                    for a, b in (span or (None, None) for span in spans)]
-            print(f"  claim {key}: {100 * d['difference']:+.1f} points{text[0]}"
-                  + (f" (paired by seed{text[1]})" if text[1] else ""))
+            interval, pair = intervals(d)
+            paired = f" (paired by seed{span(pair)})" if pair else ""
+            print(f"  claim {key}: {100 * d['difference']:+.1f} points{span(interval)}{paired}")
         late = report["still_learning"]
         print(f"  {late['best_in_last_tenth']} of {late['runs']} runs chose a checkpoint in "
               "their last tenth of steps (still learning when they stopped)")

@@ -118,6 +118,13 @@ def _interval(d: dict) -> tuple[float, float] | None:
     return d["difference"] - half, d["difference"] + half
 
 
+def intervals(d: dict) -> tuple[tuple[float, float] | None, tuple[float, float] | None]:
+    """A difference's 95% intervals: Welch's over the seeds, and paired by seed (None where a
+    side has too few seeds)."""
+    paired = d.get("paired")
+    return _interval(d), (_interval(paired | {"difference": d["difference"]}) if paired else None)
+
+
 def _verdicts(differences: dict, tables: dict) -> dict:
     """Every claim-1-to-4 difference present: the paper's figure, ours with its 95% interval,
     and the verdict by the rules above."""
@@ -129,7 +136,7 @@ def _verdicts(differences: dict, tables: dict) -> dict:
         if key not in differences:
             continue
         d = differences[key]
-        interval = _interval(d)
+        interval, paired = intervals(d)
         if interval is None:
             verdict = "inconclusive (one seed)"
         elif kind == "same":
@@ -144,7 +151,6 @@ def _verdicts(differences: dict, tables: dict) -> dict:
         if verdict in ("not reproduced", "inconclusive") and key[0] in "234" and late > total / 2:
             verdict = (f"not testable at this budget ({late} of {total} no-augmentation runs "
                        "chose a step in their last tenth: still learning)")
-        paired = d.get("paired") and _interval(d["paired"] | {"difference": d["difference"]})
         # the count goes with every verdict of claims 2 to 4, "reproduced" included: a network
         # still learning also favours "augmentation costs a little" on the image split
         caveat = (f"{late} of {total} no-augmentation runs chose a step in their last tenth"
