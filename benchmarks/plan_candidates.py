@@ -33,7 +33,8 @@ mean, when several are given):
 With `--fit-rerank FILE` it also writes the planner's second stage (`plan.rerank`,
 plan/rerank.py) for one of the models (`--fit-for RUN`, default the first): a logistic regression
 of success on the score's logit and the image's cues over the candidates that pass the
-free-space check. Fit it on training objects (`--training-meshes` lets --meshes be the models'
+free-space check (`--fit-for RUN,RUN`: for the ensemble of those runs, the mean of their
+probabilities, to serve `plan --model RUN,RUN`). Fit it on training objects (`--training-meshes` lets --meshes be the models'
 own: a folder of some of the training meshes), never on the held-out ones it is measured on:
 
     python benchmarks/plan_candidates.py --model RUN --meshes TRAIN_SUBSET --trials 180 \\
@@ -293,12 +294,16 @@ def rerank(tables, scorer, success_of, k: int = RERANK_K) -> dict:
                        "depth_offset_cm", "contact_angle_10deg", "clear", "bias"]}
 
 
-def fit_rerank(tables, threshold: float, model_index: int = 0) -> tuple[np.ndarray, dict]:
+def fit_rerank(tables, threshold: float, model_index: int | list[int] = 0
+               ) -> tuple[np.ndarray, dict]:
     """The planner's reranker (plan/rerank.py, `plan.rerank`) for the model `model_index` of
-    the tables: a logistic regression of success on rerank_inputs over every candidate that
-    passes the free-space check (the planner's default puts the check before the score, so the
-    reranker only ever sees such grasps). Returns the weights and what they were fitted on."""
-    rows = [(rerank_inputs(t["scores"][model_index], t["centroid_distance"],
+    the tables (a list of indices: the ensemble of those models, whose score is the mean of
+    their probabilities, as `plan --model RUN,RUN` scores): a logistic regression of success on
+    rerank_inputs over every candidate that passes the free-space check (the planner's default
+    puts the check before the score, so the reranker only ever sees such grasps). Returns the
+    weights and what they were fitted on."""
+    members = [model_index] if isinstance(model_index, int) else list(model_index)
+    rows = [(rerank_inputs(t["scores"][members].mean(0), t["centroid_distance"],
                            t["axis_alignment"], t["depth_offset"], t["contact_angle"]),
              t["collision_free"] & (t["robust_quality"] > threshold), t["clear"]) for t in tables
             if len(t["clear"]) and np.isfinite(t["centroid_distance"]).all()]
@@ -507,7 +512,9 @@ def main(argv: list[str] | None = None) -> int:
                              "--model (--fit-for), fitted on these trials' candidates, to FILE "
                              "(JSON)")
     parser.add_argument("--fit-for", metavar="RUN",
-                        help="the run of --model that --fit-rerank fits for (default the first)")
+                        help="the run of --model that --fit-rerank fits for (default the "
+                             "first), or a comma list of them: the ensemble `plan --model "
+                             "RUN,RUN` scores with")
     args = parser.parse_args(argv)
     if args.trials < 1 or args.candidates < 1:
         parser.error("--trials and --candidates take a whole number of at least 1.")
@@ -518,25 +525,27 @@ def main(argv: list[str] | None = None) -> int:
         if len(thresholds) > 1:
             parser.error(f"--model: the runs' datasets have other label thresholds {thresholds};"
                          " give models trained at one threshold.")
+        runs = [str(m.run) for m in models]
+        chosen = ([runs[0]] if args.fit_for is None else
+                  [str(Path(run)) for run in args.fit_for.split(",") if run])
+        if args.fit_rerank and (not chosen or len(set(chosen)) != len(chosen)
+                                or not set(chosen) <= set(runs)):
+            raise RerankError(f"--fit-for {args.fit_for}: give one of --model's runs, or a "
+                              f"comma list of some of them (an ensemble): {', '.join(runs)}.")
         out = Path(args.out)
         tables = run_tables(models, args.meshes, args.trials, out, config, args.candidates,
                             args.samples or config.quality_samples,
                             training_meshes=args.training_meshes)
         if args.fit_rerank:
-            runs = [str(m.run) for m in models]
-            chosen = runs[0] if args.fit_for is None else str(Path(args.fit_for))
-            if chosen not in runs:
-                raise RerankError(f"--fit-for {args.fit_for}: not one of --model's runs; give "
-                                  f"one of {', '.join(runs)}.")
-            index = runs.index(chosen)
-            weights, fitted = fit_rerank(tables, models[index].label_threshold, index)
-            reranker = Reranker(weights, checkpoint_digest(model_runs(models[index])),
-                                runs[index])
+            indices = [runs.index(run) for run in chosen]
+            weights, fitted = fit_rerank(tables, models[indices[0]].label_threshold, indices)
+            members = [path for i in indices for path in model_runs(models[i])]
+            reranker = Reranker(weights, checkpoint_digest(members), ",".join(chosen))
             path = Path(args.fit_rerank)
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps({**reranker.to_dict(), "meshes": str(args.meshes),
                                         **fitted}, indent=2))
-            print(f"rerank weights for {runs[index]} on {fitted['candidates']} candidates of "
+            print(f"rerank weights for {reranker.run} on {fitted['candidates']} candidates of "
                   f"{fitted['trials']} trials ({100 * fitted['success_rate']:.1f}% succeed): "
                   + ", ".join(f"{name} {w:+.3f}" for name, w in zip(INPUTS, weights))
                   + f"; wrote {path}")

@@ -515,6 +515,53 @@ def test_a_fitted_reranker_picks_rank50s_grasp_by_its_weights(run, meshes, scene
     assert "\n" not in err and "--model" in err and "fit one for this model" in err
 
 
+def test_a_reranker_fitted_for_an_ensemble_serves_that_ensemble_only(run, meshes, tmp_path,
+                                                                      capsys):
+    """`--fit-for RUN,RUN` fits the second stage on the mean of the runs' probabilities (the
+    ensemble's score) and records the ensemble's digest: `plan eval --model RUN,RUN` plans
+    with it, either run alone refuses it."""
+    from plan.rerank import rerank_inputs
+
+    data = json.loads((run / "config.json").read_text())["data"]
+    other = tmp_path / "other"
+    assert train_main(["fit", "--data", data, "--split", "object", "--arch", "gqcnn2",
+                       "--batch-size", "16", "--workers", "0", "--device", "cpu", "--aug", "none",
+                       "--steps", "3", "--seed", "1", "--out", str(other)]) == 0
+    candidates = _candidates_module()
+    out, rerank = tmp_path / "cands", tmp_path / "rerank.json"
+    both = f"{run},{other}"
+    args = ["--model", both, "--meshes", str(meshes), "--trials", "3", "--out", str(out),
+            "--candidates", "40", "--samples", "5"]
+    assert candidates.main([*args, "--fit-for", f"{run},{tmp_path / 'nowhere'}",
+                            "--fit-rerank", str(rerank)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "--fit-for" in err and not rerank.exists()
+    assert candidates.main([*args, "--fit-for", both, "--fit-rerank", str(rerank)]) == 0
+    fitted = json.loads(rerank.read_text())
+    assert fitted["run"] == both
+    x, y = [], []
+    for path in sorted((out / "trials").glob("*.npz")):
+        with np.load(path) as t:
+            clear = t["clear"]
+            x.append(rerank_inputs(t["scores"].mean(0), t["centroid_distance"],
+                                   t["axis_alignment"], t["depth_offset"],
+                                   t["contact_angle"])[clear])
+            y.append((t["collision_free"] & (t["robust_quality"] > fitted["threshold"]))[clear])
+    assert fitted["candidates"] == sum(len(v) for v in y)
+    expected = candidates.fit_logistic(np.concatenate(x), np.concatenate(y).astype(float))
+    np.testing.assert_allclose(fitted["weights"], expected, rtol=1e-6, atol=1e-9)
+    capsys.readouterr()
+    evaluate = ["eval", "--meshes", str(meshes), "--trials", "2", "--policy", "rank50",
+                "--quality-samples", "5", "--rerank", str(rerank)]
+    assert plan_main([*evaluate, "--model", both, "--out", str(tmp_path / "eval")]) == 0
+    for alone in (run, other):
+        capsys.readouterr()
+        assert plan_main([*evaluate, "--model", str(alone),
+                          "--out", str(tmp_path / f"eval-{alone.name}")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and "fit one for this model" in err
+
+
 def test_free_space_flag_sets_and_overrides_the_configs_key(run, scene, meshes, tmp_path,
                                                             capsys):
     """`--free-space` turns the check on (the grasp planned is clear of the image's surfaces, and
