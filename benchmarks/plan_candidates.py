@@ -34,8 +34,9 @@ With `--fit-rerank FILE` it also writes the planner's second stage (`plan.rerank
 plan/rerank.py) for one of the models (`--fit-for RUN`, default the first): a logistic regression
 of success on the score's logit and the image's cues over the candidates that pass the
 free-space check (`--fit-for RUN,RUN`: for the ensemble of those runs, the mean of their
-probabilities, to serve `plan --model RUN,RUN`). Fit it on training objects (`--training-meshes` lets --meshes be the models'
-own: a folder of some of the training meshes), never on the held-out ones it is measured on:
+probabilities, to serve `plan --model RUN,RUN`). Fit it on training objects
+(`--training-meshes` lets --meshes be the models' own: a folder of some of the training
+meshes), never on the held-out ones it is measured on:
 
     python benchmarks/plan_candidates.py --model RUN --meshes TRAIN_SUBSET --trials 180 \\
         --out DIR --training-meshes --fit-rerank rerank.json
