@@ -311,14 +311,20 @@ def test_plan_eval_with_free_space_plans_only_grasps_clear_of_the_image(run, mes
         assert clear_of_surface(scene.depth, scene.intr, grasp, model.build.gripper, clearance)[0]
 
 
-def test_an_ensemble_scores_the_mean_of_its_runs(run, tmp_path, capsys):
-    from plan.model import load_planning_model
-
+def _second_run(run, tmp_path):
+    """Another network on the run's dataset (3 steps, seed 1): an ensemble's second member."""
     data = json.loads((run / "config.json").read_text())["data"]
     other = tmp_path / "other"
     assert train_main(["fit", "--data", data, "--split", "object", "--arch", "gqcnn2",
                        "--batch-size", "16", "--workers", "0", "--device", "cpu", "--aug", "none",
                        "--steps", "3", "--seed", "1", "--out", str(other)]) == 0
+    return other
+
+
+def test_an_ensemble_scores_the_mean_of_its_runs(run, tmp_path, capsys):
+    from plan.model import load_planning_model
+
+    other = _second_run(run, tmp_path)
     one, two = load_planning_model(run, "cpu"), load_planning_model(other, "cpu")
     both = load_planning_model(f"{run},{other}", "cpu")
     assert both.name == f"{run},{other}" and one.name == str(run)
@@ -522,11 +528,7 @@ def test_a_reranker_fitted_for_an_ensemble_serves_that_ensemble_only(run, meshes
     with it, either run alone refuses it."""
     from plan.rerank import rerank_inputs
 
-    data = json.loads((run / "config.json").read_text())["data"]
-    other = tmp_path / "other"
-    assert train_main(["fit", "--data", data, "--split", "object", "--arch", "gqcnn2",
-                       "--batch-size", "16", "--workers", "0", "--device", "cpu", "--aug", "none",
-                       "--steps", "3", "--seed", "1", "--out", str(other)]) == 0
+    other = _second_run(run, tmp_path)
     candidates = _candidates_module()
     out, rerank = tmp_path / "cands", tmp_path / "rerank.json"
     both = f"{run},{other}"
