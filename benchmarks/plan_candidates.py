@@ -43,6 +43,10 @@ meshes), never on the held-out ones it is measured on:
     plan eval --model RUN --meshes HELDOUT --trials 180 --out EVAL --policy rank50,fast \\
         --rerank rerank.json
 
+`--split-side val` takes the meshes of --meshes (then the folder of the training meshes) whose
+objects are on the validation side of the first model's object split, objects it never trained
+on (docs/planning.md, "Choosing before measuring").
+
 Resumable: each trial's table is DIR/trials/NNNNN.npz, written whole or not at all, and a rerun
 with the same arguments scores only the trials that are missing. A rerun with more runs after
 the same --model list scores the tables' candidates with the new runs only, without judging
@@ -68,7 +72,8 @@ from datagen.config import ConfigError  # noqa: E402
 from datagen.shards import DatasetError  # noqa: E402
 from plan.config import load_eval_config  # noqa: E402
 from plan.evaluate import (EvalError, _policy_key, grasp_outcomes, load_heldout,  # noqa: E402
-                           object_mask, refuse_training_meshes, trial_scene, with_new_defaults)
+                           object_mask, refuse_training_meshes, side_meshes, trial_scene,
+                           with_new_defaults)
 from plan.grasps import SurfaceCheck, sample_image_grasps, surface_depth  # noqa: E402
 from plan.rerank import (INPUTS, RerankError, Reranker, checkpoint_digest,  # noqa: E402
                          fit_logistic, image_cues, jaw_contact_angles, model_runs,
@@ -138,16 +143,18 @@ def candidate_table(trial: int, objects, models, config, num_candidates: int,
 
 
 def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidates: int,
-               num_samples: int, progress: bool = True,
-               training_meshes: bool = False) -> list[dict]:
+               num_samples: int, progress: bool = True, training_meshes: bool = False,
+               side: str | None = None) -> list[dict]:
     """Every trial's table, computing the missing ones into out/trials/. `training_meshes`
-    lets the meshes be the models' training objects (to fit a reranker on)."""
+    lets the meshes be the models' training objects (to fit a reranker on); `side` ("val" or
+    "test") takes the meshes of the objects on that side of the first model's object split."""
     from tqdm import tqdm
 
-    objects, _ = load_heldout(meshes, models[0], training_meshes)
+    objects, _ = load_heldout(meshes, models[0], training_meshes, side)
+    paths = side_meshes(meshes, models[0], side) if side else None
     for model in models[1:]:
         if not training_meshes:
-            refuse_training_meshes(meshes, model)
+            refuse_training_meshes(meshes, model, paths)
         # the scenes are drawn with the first model's camera settings (one image a trial, so
         # images_per_pose plays no part)
         if replace(model.build.render, images_per_pose=1) != replace(models[0].build.render,
@@ -157,6 +164,8 @@ def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidat
     settings = {"models": [str(m.run) for m in models], "meshes": str(meshes),
                 "candidates": num_candidates, "samples": num_samples,
                 "config": config.to_dict(), "objects": [o.name for o in objects]}
+    if side:  # absent otherwise, so that tables written before it resume
+        settings["split_side"] = side
     out.mkdir(parents=True, exist_ok=True)
     settings_path = out / "settings.json"
     if settings_path.is_file():
@@ -490,7 +499,7 @@ def draw(path: Path, rep: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from plan.model import load_planning_model
+    from plan.model import SPLIT_SIDES, load_planning_model
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", required=True, help="run folder, or a comma list of them")
@@ -508,6 +517,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="allow meshes the models were trained on (to fit --fit-rerank on "
                              "training objects: a reranker fitted on held-out ones is no "
                              "measure of them)")
+    parser.add_argument("--split-side", choices=SPLIT_SIDES,
+                        help="take the meshes of --meshes whose objects are on this side of the "
+                             "first model's object split (val: objects it never trained on, "
+                             "from the folder of its training meshes)")
     parser.add_argument("--fit-rerank", metavar="FILE",
                         help="write the planner's second stage (plan.rerank) for one "
                              "--model (--fit-for), fitted on these trials' candidates, to FILE "
@@ -536,7 +549,7 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out)
         tables = run_tables(models, args.meshes, args.trials, out, config, args.candidates,
                             args.samples or config.quality_samples,
-                            training_meshes=args.training_meshes)
+                            training_meshes=args.training_meshes, side=args.split_side)
         if args.fit_rerank:
             indices = [runs.index(run) for run in chosen]
             weights, fitted = fit_rerank(tables, models[indices[0]].label_threshold, indices)

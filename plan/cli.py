@@ -12,6 +12,7 @@ from pathlib import Path
 from datagen.config import ConfigError, check_value, integer_at_least
 from datagen.shards import DatasetError
 from plan.images import InputError
+from plan.model import SPLIT_SIDES
 from plan.policy import POLICIES
 from train.config import DEVICES
 
@@ -69,6 +70,11 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--free-space", dest="free_space", action=argparse.BooleanOptionalAction,
                    help=FREE_SPACE_HELP)
     e.add_argument("--rerank", help=RERANK_HELP)
+    e.add_argument("--split-side", dest="split_side", choices=SPLIT_SIDES,
+                   help="plan on the meshes of --meshes whose objects are on this side of the "
+                        "model's object split (val: never trained on) instead of held-out "
+                        "meshes: choose a policy or second stage there, then evaluate the "
+                        "held-out objects once")
     e.add_argument("--json", action="store_true", help="print the report as JSON")
     e.add_argument("--device", choices=DEVICES, default="auto",
                    help="auto (cuda if available, as train) | cpu | cuda")
@@ -193,11 +199,14 @@ def _eval(args: argparse.Namespace) -> int:
     config = load_eval_config(args.config, overrides)
     policies = parse_policies(args.policy)
     model = load_planning_model(args.model, args.device)
-    report = evaluate_policies(model, args.meshes, args.trials, policies, args.out, config)
+    report = evaluate_policies(model, args.meshes, args.trials, policies, args.out, config,
+                               side=args.split_side)
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    print(f"{report['objects']} held-out objects, {args.trials} trials; success = collision-free "
+    objects = (f"{report['objects']} objects of the split's {args.split_side} side"
+               if args.split_side else f"{report['objects']} held-out objects")
+    print(f"{objects}, {args.trials} trials; success = collision-free "
           f"and robust quality > {report['label_threshold']}")
     print(f"{'policy':<9} {'success':>8} {'95% interval':>15} {'robust q':>9} {'seconds':>8} "
           f"{'net evals':>9}")

@@ -88,10 +88,12 @@ def mesh_paths(meshes: str | Path) -> list[Path]:
     return paths
 
 
-def refuse_training_meshes(meshes: str | Path, model: PlanningModel) -> list[Path]:
-    """The mesh files of the folder `meshes` (`mesh_paths`); EvalError if any of them is an
-    object of the model's training split (by the object id its dataset's ingest gives it)."""
-    paths = mesh_paths(meshes)
+def refuse_training_meshes(meshes: str | Path, model: PlanningModel,
+                           paths: list[Path] | None = None) -> list[Path]:
+    """The mesh files of the folder `meshes` (`mesh_paths`; or `paths`, some of them); EvalError
+    if any of them is an object of the model's training split (by the object id its dataset's
+    ingest gives it)."""
+    paths = mesh_paths(meshes) if paths is None else paths
     seen = model.training_object_ids()
     clash = [p.name for p in paths if object_id_for(p, model.build.ingest) in seen]
     if clash:
@@ -102,14 +104,31 @@ def refuse_training_meshes(meshes: str | Path, model: PlanningModel) -> list[Pat
     return paths
 
 
-def load_heldout(meshes: str | Path, model: PlanningModel,
-                 training_meshes: bool = False) -> tuple[list[HeldOutObject], list]:
+def side_meshes(meshes: str | Path, model: PlanningModel, side: str) -> list[Path]:
+    """The mesh files of the folder `meshes` whose objects are on `side` ("val" or "test") of
+    the model's object split (`PlanningModel.split_object_ids`); EvalError if none is."""
+    ids = model.split_object_ids(side)
+    paths = [p for p in mesh_paths(meshes) if object_id_for(p, model.build.ingest) in ids]
+    if not paths:
+        raise EvalError(f"--split-side {side}: no mesh of --meshes {meshes} is an object of the "
+                        f"{side} side of the model's split; give the folder of meshes its "
+                        "training dataset was built from.")
+    return paths
+
+
+def load_heldout(meshes: str | Path, model: PlanningModel, training_meshes: bool = False,
+                 side: str | None = None) -> tuple[list[HeldOutObject], list]:
     """The usable objects of a mesh folder, ingested with the training dataset's settings, and
     [(name, reason)] for the skipped ones. Raises EvalError if any mesh is an object of the
     model's training split, unless `training_meshes` (a measurement on training objects, such
-    as fitting a reranker: benchmarks/plan_candidates.py --training-meshes)."""
+    as fitting a reranker: benchmarks/plan_candidates.py --training-meshes). With `side` ("val"
+    or "test"), only the meshes of the objects on that side of the model's object split
+    (`side_meshes`): objects it never trained on, from the folder of its training meshes."""
     build = model.build
-    paths = mesh_paths(meshes) if training_meshes else refuse_training_meshes(meshes, model)
+    if side is not None:
+        paths = refuse_training_meshes(meshes, model, side_meshes(meshes, model, side))
+    else:
+        paths = mesh_paths(meshes) if training_meshes else refuse_training_meshes(meshes, model)
     objects, skipped = [], []
     for path in paths:
         try:
@@ -322,15 +341,20 @@ def with_new_defaults(old: dict, new: dict) -> dict:
 
 
 def evaluate_policies(model: PlanningModel, meshes: str | Path, trials: int, policies: list[str],
-                      out: str | Path, config: EvalConfig, progress: bool = True) -> dict:
-    """Run (or resume) the trials into out/trials.jsonl; write out/eval.json and out/grid.png."""
+                      out: str | Path, config: EvalConfig, progress: bool = True,
+                      side: str | None = None) -> dict:
+    """Run (or resume) the trials into out/trials.jsonl; write out/eval.json and out/grid.png.
+    `side` ("val" or "test"): the trials are on the meshes of --meshes on that side of the
+    model's object split (`load_heldout`) instead of on held-out meshes."""
     from tqdm import tqdm
 
     out = Path(out)
-    objects, skipped = load_heldout(meshes, model)
+    objects, skipped = load_heldout(meshes, model, side=side)
     out.mkdir(parents=True, exist_ok=True)
     settings = {"model": model.name, "meshes": str(meshes), "policies": policies,
                 "config": config.to_dict(), "objects": [o.name for o in objects]}
+    if side is not None:  # absent otherwise, so that evaluations written before it resume
+        settings["split_side"] = side
     if config.plan.rerank:  # the file's weights: a file fitted again is another second stage
         settings["rerank_weights"] = load_reranker(config.plan.rerank,
                                                    model_runs(model)).to_dict()
@@ -370,7 +394,8 @@ def evaluate_policies(model: PlanningModel, meshes: str | Path, trials: int, pol
             records.extend(new)
     records.sort(key=lambda r: (r["trial"], policies.index(r["policy"])))
     report = {"model": model.name, "arch": model.arch, "meshes": str(meshes),
-              "objects": len(objects), "skipped": [{"name": n, "reason": r} for n, r in skipped],
+              "objects": len(objects), "split_side": side,
+              "skipped": [{"name": n, "reason": r} for n, r in skipped],
               "trials": trials, "label_threshold": model.label_threshold,
               "quality_samples": config.quality_samples, "policies": summarise(records, policies),
               "inference": {name: path.path for name, path in model.paths.items()},

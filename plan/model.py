@@ -113,6 +113,26 @@ class PlanningModel:
             return p.reshape(views, len(z)).mean(axis=0)
         return score
 
+    def split_object_ids(self, side: str) -> set[int]:
+        """object_id of every object on `side` (SPLIT_SIDES: "val" or "test") of the run's object
+        split, for an ensemble on that side of every run's: objects the network never trained
+        on, whose scenes can choose a policy or fit a second stage before the held-out objects
+        are evaluated once. DatasetError for a run split otherwise (its val objects have rows in
+        training too)."""
+        if side not in SPLIT_SIDES:
+            raise ValueError(f"side {side!r}: give one of {', '.join(SPLIT_SIDES)}.")
+        if self.members:
+            return set.intersection(*(m.split_object_ids(side)
+                                      for m in (replace(self, members=()), *self.members)))
+        from train.split import load_split
+
+        split = load_split(self.run)
+        if split.get("id_field") != "object_id":
+            raise DatasetError(f"--split-side {side}: {self.run} was split by "
+                               f"{split.get('id_field')}, so the objects of its {side} side have "
+                               "rows in training too; give a run trained with --split object.")
+        return set(map(int, split.get(f"{side}_ids") or ()))
+
     def training_object_ids(self) -> set[int]:
         """object_id of every object with a row on the training side of the run's split (of
         any run of an ensemble)."""
@@ -134,6 +154,7 @@ class PlanningModel:
 
 
 VIEWS = (1, 2, 4)
+SPLIT_SIDES = ("val", "test")  # plan eval --split-side
 
 
 def symmetric_views(images: np.ndarray, views: int) -> np.ndarray:

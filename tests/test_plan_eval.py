@@ -173,6 +173,64 @@ def test_plan_eval_refuses_training_objects(meshes):
     assert sorted(o.name for o in objects) == ["box", "can"]
 
 
+def test_split_side_plans_on_the_objects_of_one_side_of_the_models_split(run, meshes, tmp_path,
+                                                                         capsys, monkeypatch):
+    from dataclasses import replace
+
+    from datagen.shards import DatasetError
+    from plan.model import PlanningModel, load_planning_model
+
+    ingest = BuildConfig().ingest
+    box, can = (object_id_for(meshes / name, ingest) for name in ("box.stl", "can.stl"))
+
+    class Model:  # the part of PlanningModel load_heldout reads
+        build = BuildConfig()
+
+        @staticmethod
+        def split_object_ids(side):
+            return {"val": {box}, "test": {can}}[side]
+
+        @staticmethod
+        def training_object_ids():
+            return set()
+
+    assert [o.name for o in load_heldout(meshes, Model(), side="val")[0]] == ["box"]
+    assert [o.name for o in load_heldout(meshes, Model(), side="test")[0]] == ["can"]
+    # a real run's sides are its split.json's, apart from its training objects; an ensemble's
+    # are those on that side of every run's split
+    model = load_planning_model(run, "cpu")
+    split = json.loads((run / "split.json").read_text())
+    assert model.split_object_ids("val") == set(split["val_ids"]) and split["val_ids"]
+    assert not model.split_object_ids("val") & model.training_object_ids()
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "split.json").write_text(json.dumps({**split, "val_ids": split["val_ids"][:1]}))
+    assert replace(model, members=(replace(model, run=other),)).split_object_ids("val") \
+        == set(split["val_ids"][:1])
+    # a run split by image has objects on both sides: refused
+    (other / "split.json").write_text(json.dumps({**split, "id_field": "image_id"}))
+    with pytest.raises(DatasetError, match="give a run trained with --split object"):
+        replace(model, run=other).split_object_ids("val")
+    # no mesh of the folder on the side asked: one sentence, nothing written
+    out = tmp_path / "eval"
+    args = ["eval", "--model", str(run), "--meshes", str(meshes), "--trials", "2",
+            "--policy", "rank10,random", "--out", str(out), "--quality-samples", "10",
+            "--split-side", "val"]
+    assert plan_main(args) == 2
+    assert "--split-side val: no mesh of --meshes" in capsys.readouterr().err
+    assert not out.exists()
+    # with the box on the run's validation side, plan eval plans on it alone and says so
+    monkeypatch.setattr(PlanningModel, "split_object_ids", lambda self, side: {box})
+    assert plan_main(args + ["--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["objects"] == 1 and report["split_side"] == "val"
+    records = [json.loads(line) for line in (out / "trials.jsonl").read_text().splitlines()]
+    assert {r["object"] for r in records} == {"box"} and len(records) == 4
+    # the folder holds that side's evaluation: the held-out one is refused there
+    assert plan_main(args[:-2]) == 2
+    assert "holds an evaluation with other settings" in capsys.readouterr().err
+
+
 def test_policy_names_and_wilson():
     assert parse_policies("cem, rank50,oracle") == ["cem", "rank50", "oracle"]
     for bad in ("cem,greedy", "rank0", "cem,cem"):
