@@ -7,7 +7,10 @@
 # angle its jaws meet it at) fitted once on 60 training objects' candidates (a rerun keeps the
 # file, so an evaluation behind it resumes with the same weights); then `plan eval` of
 # both, with and without it, on the 60 held-out objects, 4 trials each, with cem, fast, rank50,
-# random and oracle, the paired comparisons and the table of them all (OUT/table.md).
+# random and oracle, the paired comparisons and the table of them all (OUT/table.md); last, each
+# network behind its stage on the validation objects of its object split (`plan eval --split-side
+# val`: training meshes it never trained on), where the policy is chosen before reading the
+# held-out table (OUT/validation.md).
 #   bash scripts/planner_measure.sh STUDY_WORK OUT
 # STUDY_WORK is a study work folder whose meshes are made (`benchmarks/study.py --work DIR
 # --budget cpu --max-steps 4` makes them: WORK/meshes/train and WORK/meshes/heldout); OUT (outside
@@ -99,3 +102,12 @@ python benchmarks/plan_compare.py "$out/plan-mesh-rerank" "$out/plan-onpolicy-re
 python benchmarks/plan_compare.py "$out/plan-onpolicy" "$out/plan-onpolicy-rerank"
 python benchmarks/plan_table.py "on-policy=$out/plan-onpolicy" "on-policy + rerank=$out/plan-onpolicy-rerank" \
   "mesh=$out/plan-mesh" "mesh + rerank=$out/plan-mesh-rerank" | tee "$out/table.md"
+
+echo "planner_measure: each network behind its stage on its split's validation objects"
+for name in onpolicy mesh; do
+  plan eval --model "$out/run-$name" --meshes "$work/meshes/train" --split-side val \
+    --trials "$trials" --out "$out/val-$name-rerank" --policy cem,fast,rank50 \
+    --rerank "$out/rerank-$name.json"
+done
+python benchmarks/plan_table.py "on-policy + rerank, validation objects=$out/val-onpolicy-rerank" \
+  "mesh + rerank, validation objects=$out/val-mesh-rerank" | tee "$out/validation.md"
