@@ -150,8 +150,8 @@ def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidat
     "test") takes the meshes of the objects on that side of the first model's object split."""
     from tqdm import tqdm
 
-    objects, _ = load_heldout(meshes, models[0], training_meshes, side)
     paths = side_meshes(meshes, models[0], side) if side else None
+    objects, _ = load_heldout(meshes, models[0], training_meshes, paths)
     for model in models[1:]:
         if not training_meshes:
             refuse_training_meshes(meshes, model, paths)

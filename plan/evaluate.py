@@ -117,18 +117,17 @@ def side_meshes(meshes: str | Path, model: PlanningModel, side: str) -> list[Pat
 
 
 def load_heldout(meshes: str | Path, model: PlanningModel, training_meshes: bool = False,
-                 side: str | None = None) -> tuple[list[HeldOutObject], list]:
+                 paths: list[Path] | None = None) -> tuple[list[HeldOutObject], list]:
     """The usable objects of a mesh folder, ingested with the training dataset's settings, and
     [(name, reason)] for the skipped ones. Raises EvalError if any mesh is an object of the
     model's training split, unless `training_meshes` (a measurement on training objects, such
-    as fitting a reranker: benchmarks/plan_candidates.py --training-meshes). With `side` ("val"
-    or "test"), only the meshes of the objects on that side of the model's object split
-    (`side_meshes`): objects it never trained on, from the folder of its training meshes."""
+    as fitting a reranker: benchmarks/plan_candidates.py --training-meshes). `paths`: some of
+    the folder's mesh files to load instead of all of them (`side_meshes`: those of the objects
+    on one side of the model's object split, which it never trained on)."""
     build = model.build
-    if side is not None:
-        paths = refuse_training_meshes(meshes, model, side_meshes(meshes, model, side))
-    else:
-        paths = mesh_paths(meshes) if training_meshes else refuse_training_meshes(meshes, model)
+    paths = mesh_paths(meshes) if paths is None else paths
+    if not training_meshes:
+        refuse_training_meshes(meshes, model, paths)
     objects, skipped = [], []
     for path in paths:
         try:
@@ -349,7 +348,8 @@ def evaluate_policies(model: PlanningModel, meshes: str | Path, trials: int, pol
     from tqdm import tqdm
 
     out = Path(out)
-    objects, skipped = load_heldout(meshes, model, side=side)
+    paths = side_meshes(meshes, model, side) if side is not None else None
+    objects, skipped = load_heldout(meshes, model, paths=paths)
     out.mkdir(parents=True, exist_ok=True)
     settings = {"model": model.name, "meshes": str(meshes), "policies": policies,
                 "config": config.to_dict(), "objects": [o.name for o in objects]}

@@ -12,7 +12,7 @@ from datagen.ingest import object_id_for
 from datagen.raycast import MeshRaycaster
 from datagen.render import render_depth, sample_cameras
 from plan.cli import main as plan_main
-from plan.evaluate import EvalError, load_heldout, parse_policies, wilson_interval
+from plan.evaluate import EvalError, load_heldout, parse_policies, side_meshes, wilson_interval
 from plan.grasps import ImageGrasps
 from plan.images import write_intrinsics
 from train.cli import main as train_main
@@ -194,8 +194,10 @@ def test_split_side_plans_on_the_objects_of_one_side_of_the_models_split(run, me
         def training_object_ids():
             return set()
 
-    assert [o.name for o in load_heldout(meshes, Model(), side="val")[0]] == ["box"]
-    assert [o.name for o in load_heldout(meshes, Model(), side="test")[0]] == ["can"]
+    for side, name in (("val", "box"), ("test", "can")):
+        paths = side_meshes(meshes, Model(), side)
+        assert [p.name for p in paths] == [f"{name}.stl"]
+        assert [o.name for o in load_heldout(meshes, Model(), paths=paths)[0]] == [name]
     # a real run's sides are its split.json's, apart from its training objects; an ensemble's
     # are those on that side of every run's split
     model = load_planning_model(run, "cpu")
