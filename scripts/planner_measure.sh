@@ -22,7 +22,9 @@
 # RERANK_TRIALS (180), WORKERS (1), BATCH (128), EVERY (222: validations and checkpoints), POLICIES
 # (cem,fast,rank50,random,oracle), ARCH (gqcnn2; `improved` trains the Improved GQ-CNN on both
 # datasets instead: give it an OUT of its own, with the datasets linked in to skip their builds),
-# PRECISION (auto: bf16 where the CPU computes it natively, else fp32; train/precision.py).
+# PRECISION (auto: bf16 where the CPU computes it natively, else fp32; train/precision.py), AUG
+# (none; `all` or a list such as `sym,multz` trains both networks with those augmentations,
+# train/augment.py: give it an OUT of its own).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ $# -ne 2 ]; then
@@ -40,7 +42,7 @@ bash scripts/setup.sh
 export PATH="$PWD/.venv/bin:$PATH"
 grasps=${GRASPS:-12}; images=${IMAGES:-1}
 mesh_grasps=${MESH_GRASPS:-48}; mesh_images=${MESH_IMAGES:-2}
-arch=${ARCH:-gqcnn2}; precision=${PRECISION:-auto}; epochs=${EPOCHS:-4}; trials=${TRIALS:-240}; policies=${POLICIES:-cem,fast,rank50,random,oracle}
+arch=${ARCH:-gqcnn2}; aug=${AUG:-none}; precision=${PRECISION:-auto}; epochs=${EPOCHS:-4}; trials=${TRIALS:-240}; policies=${POLICIES:-cem,fast,rank50,random,oracle}
 rerank_objects=${RERANK_OBJECTS:-60}; rerank_trials=${RERANK_TRIALS:-180}
 workers=${WORKERS:-1}; every=${EVERY:-222}; batch=${BATCH:-128}
 
@@ -56,7 +58,7 @@ fit() {  # fit NAME DATA: ARCH (GQ-CNN 2.0 by default), object split, seed 0, EP
   if [ -f "$run/last.pt" ]; then
     train fit --out "$run" --resume
   else
-    train fit --data "$out/$2" --out "$run" --split object --arch "$arch" --aug none \
+    train fit --data "$out/$2" --out "$run" --split object --arch "$arch" --aug "$aug" \
       --precision "$precision" --epochs "$epochs" --seed 0 --batch-size "$batch" --workers "$workers" --config "$out/every.json"
   fi
   train eval "$run" --json > "$run/eval.json"
