@@ -170,11 +170,14 @@ def run_tables(models, meshes: str, trials: int, out: Path, config, num_candidat
     settings_path = out / "settings.json"
     if settings_path.is_file():
         stored = with_new_defaults(json.loads(settings_path.read_text()), settings)
-        added = settings["models"][:len(stored["models"])] == stored["models"]
-        if {**stored, "models": settings["models"]} != settings or not added:
-            raise EvalError(f"--out {out} holds candidates of other settings (models, meshes, "
-                            "candidates, samples or config); use a new --out, the same "
-                            "arguments, or the same --model with more runs after it.")
+        if {**stored, "models": settings["models"]} != settings:
+            raise EvalError(f"--out {out} holds candidates of other settings (meshes, "
+                            "candidates, samples or config); use a new --out or the same "
+                            "arguments.")
+        if settings["models"][:len(stored["models"])] != stored["models"]:
+            raise EvalError(f"--out {out} holds tables scored with --model "
+                            f"{','.join(stored['models'])}; give those runs first, with more "
+                            "runs after them, or use a new --out.")
     settings_path.write_text(json.dumps(settings, indent=2))
     folder = out / "trials"
     folder.mkdir(exist_ok=True)

@@ -473,7 +473,7 @@ def test_candidate_tables_hold_rank50s_candidates_and_pick(run, meshes, tmp_path
                     np.testing.assert_array_equal(t[key], value)
     capsys.readouterr()
     assert candidates.main(["--model", str(copy), *args[2:]]) == 2  # not the tables' first run
-    assert "more runs after it" in capsys.readouterr().err
+    assert f"scored with --model {run},{copy}; give those runs first" in capsys.readouterr().err
     # tables written before a config key existed resume while the key keeps its default
     stored = json.loads((out / "settings.json").read_text())
     del stored["config"]["plan"]["rerank"]
