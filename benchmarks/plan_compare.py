@@ -10,6 +10,12 @@ Dex-Net's), so a model trained on labels at another threshold is judged by the s
     python benchmarks/plan_compare.py BASELINE_EVAL OTHER_EVAL [--threshold 0.002]
         [--policies cem rank50 ...] [--pair rank50:rank100 ...]
 
+Either side may be a comma list of folders, evaluations of the same meshes with other seeds
+(`plan eval --seed`): their trials are pooled, the i-th folder of BASELINE paired with the i-th of
+OTHER, so 240 trials at seed 0 and 240 at seed 1 compare as 480 paired trials. A list whose two
+folders were evaluated with the same seed (by their settings.json) is refused: its trials would
+count the same scenes twice.
+
 `--pair A:B` pairs BASELINE's policy A with OTHER's policy B instead of same-named policies, so
 two policies of one evaluation compare trial by trial too (give the folder twice). A trial's
 scene does not depend on the policy, only its plan does.
@@ -28,12 +34,32 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from plan.evaluate import wilson_interval  # noqa: E402
 
 
-def trials(folder: Path) -> dict[tuple[int, str], dict]:
-    path = folder / "trials.jsonl"
-    if not path.is_file():
-        raise SystemExit(f"{path}: no such file; give a folder `plan eval --out` wrote.")
-    records = (json.loads(line) for line in path.read_text().splitlines() if line.strip())
-    return {(r["trial"], r["policy"]): r for r in records}
+def trials(spec: Path | str) -> dict[tuple[tuple[int, int], str], dict]:
+    """The records of one evaluation folder, or of a comma list of them, by ((the folder's place
+    in the list, trial), policy)."""
+    folders = [Path(part) for part in str(spec).split(",") if part]
+    seeds: dict[int, Path] = {}
+    out = {}
+    for index, folder in enumerate(folders):
+        path = folder / "trials.jsonl"
+        if not path.is_file():
+            raise SystemExit(f"{path}: no such file; give a folder `plan eval --out` wrote.")
+        settings = folder / "settings.json"
+        if len(folders) > 1 and settings.is_file():
+            seed = json.loads(settings.read_text()).get("config", {}).get("seed")
+            if seed in seeds:
+                raise SystemExit(f"{folder} and {seeds[seed]} were both evaluated with seed {seed}, "
+                                 "so they planned on the same scenes; pool evaluations of other "
+                                 "`plan eval --seed`.")
+            seeds[seed] = folder
+        records = (json.loads(line) for line in path.read_text().splitlines() if line.strip())
+        out.update({((index, r["trial"]), r["policy"]): r for r in records})
+    return out
+
+
+def _trial_name(key: tuple[int, int]) -> str:
+    index, trial = key
+    return f"trial {trial}" if index == 0 else f"trial {trial} of folder {index + 1}"
 
 
 def compare(base: dict, other: dict, policy: str, threshold: float,
@@ -48,8 +74,8 @@ def compare(base: dict, other: dict, policy: str, threshold: float,
     for t in common:
         a, b = base[(t, policy)], other[(t, mate)]
         if (a["object"], a["pose_index"]) != (b["object"], b["pose_index"]):
-            raise SystemExit(f"trial {t}: the two evaluations planned on other scenes; give two "
-                             "evaluations with the same seed, meshes and render settings.")
+            raise SystemExit(f"{_trial_name(t)}: the two evaluations planned on other scenes; give "
+                             "two evaluations with the same seed, meshes and render settings.")
 
     def ok(r: dict) -> int:
         return int(bool(r["collision_free"]) and r["robust_quality"] > threshold)
@@ -76,13 +102,16 @@ def pair_of(text: str) -> tuple[str, str]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("base", type=Path)
-    parser.add_argument("other", type=Path)
+    parser.add_argument("base", help="a plan eval folder, or a comma list of them (other seeds)")
+    parser.add_argument("other", help="the same, paired folder by folder with BASE")
     parser.add_argument("--threshold", type=float, default=0.002)
     parser.add_argument("--policies", nargs="*", help="default: those both folders evaluated")
     parser.add_argument("--pair", nargs="*", default=[], metavar="A:B",
                         help="BASE's policy A against OTHER's policy B (instead of --policies)")
     args = parser.parse_args(argv)
+    if args.base.count(",") != args.other.count(","):
+        raise SystemExit(f"BASE {args.base} and OTHER {args.other} list other numbers of folders; "
+                         "give one folder per seed on each side, in the same order.")
     base, other = trials(args.base), trials(args.other)
     pairs = [pair_of(text) for text in args.pair]
     policies = args.policies or sorted({p for _, p in base} & {p for _, p in other})

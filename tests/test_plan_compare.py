@@ -86,3 +86,29 @@ def test_plan_table_puts_folders_side_by_side_with_the_gap_to_the_oracle(tmp_pat
     assert "| first | 0.50 |  |  |  |" in lines
     with pytest.raises(SystemExit, match="eval.json: no such file"):
         pt.main([str(tmp_path / "missing")])
+
+
+def test_pools_evaluations_of_other_seeds_folder_by_folder(tmp_path, capsys):
+    pc = _module()
+    a0 = _write(tmp_path / "a0", {"fast": [.003, 0, 0]})
+    a1 = _write(tmp_path / "a1", {"fast": [0, 0, 0]})
+    b0 = _write(tmp_path / "b0", {"fast": [.003, .003, 0]})
+    b1 = _write(tmp_path / "b1", {"fast": [.003, 0, .003]})
+    for folder, seed in ((a0, 0), (a1, 1), (b0, 0), (b1, 1)):
+        (folder / "settings.json").write_text(json.dumps({"config": {"seed": seed}}))
+    r = pc.compare(pc.trials(f"{a0},{a1}"), pc.trials(f"{b0},{b1}"), "fast", 0.002)
+    # 6 paired trials: base 1 success, other 4; gained 3 (trial 1 of the first, 0 and 2 of the second)
+    assert (r["trials"], r["gained"], r["lost"]) == (6, 3, 0)
+    assert r["base"] == pytest.approx(1 / 6) and r["other"] == pytest.approx(4 / 6)
+    pc.main([f"{a0},{a1}", f"{b0},{b1}"])
+    assert " 6 " in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="other numbers of folders"):
+        pc.main([f"{a0},{a1}", str(b0)])
+    (a1 / "settings.json").write_text(json.dumps({"config": {"seed": 0}}))
+    with pytest.raises(SystemExit, match="both evaluated with seed 0"):
+        pc.trials(f"{a0},{a1}")
+    # the second folder's scenes are checked as the first's, and named by their folder
+    (a1 / "settings.json").write_text(json.dumps({"config": {"seed": 1}}))
+    b2 = _write(tmp_path / "b2", {"fast": [.003, 0, 0]}, poses=[0, 1, 0])
+    with pytest.raises(SystemExit, match="trial 1 of folder 2: the two evaluations planned"):
+        pc.compare(pc.trials(f"{a0},{a1}"), pc.trials(f"{b0},{b2}"), "fast", 0.002)
