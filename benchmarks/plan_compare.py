@@ -38,23 +38,31 @@ def trials(spec: Path | str) -> dict[tuple[tuple[int, int], str], dict]:
     """The records of one evaluation folder, or of a comma list of them, by ((the folder's place
     in the list, trial), policy)."""
     folders = [Path(part) for part in str(spec).split(",") if part]
-    seeds: dict[int, Path] = {}
+    refuse_repeated_seeds(folders)
     out = {}
     for index, folder in enumerate(folders):
         path = folder / "trials.jsonl"
         if not path.is_file():
             raise SystemExit(f"{path}: no such file; give a folder `plan eval --out` wrote.")
-        settings = folder / "settings.json"
-        if len(folders) > 1 and settings.is_file():
-            seed = json.loads(settings.read_text()).get("config", {}).get("seed")
-            if seed in seeds:
-                raise SystemExit(f"{folder} and {seeds[seed]} were both evaluated with seed {seed}, "
-                                 "so they planned on the same scenes; pool evaluations of other "
-                                 "`plan eval --seed`.")
-            seeds[seed] = folder
         records = (json.loads(line) for line in path.read_text().splitlines() if line.strip())
         out.update({((index, r["trial"]), r["policy"]): r for r in records})
     return out
+
+
+def refuse_repeated_seeds(folders: list[Path]) -> None:
+    """Refuse to pool two evaluation folders whose settings.json name the same seed: they planned
+    on the same scenes, so pooling would count each scene twice."""
+    seeds: dict[int, Path] = {}
+    for folder in folders if len(folders) > 1 else []:
+        settings = folder / "settings.json"
+        if not settings.is_file():
+            continue
+        seed = json.loads(settings.read_text()).get("config", {}).get("seed")
+        if seed in seeds:
+            raise SystemExit(f"{folder} and {seeds[seed]} were both evaluated with seed {seed}, "
+                             "so they planned on the same scenes; pool evaluations of other "
+                             "`plan eval --seed`.")
+        seeds[seed] = folder
 
 
 def _trial_name(key: tuple[int, int]) -> str:

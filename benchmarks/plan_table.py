@@ -5,7 +5,10 @@ plan (each policy's `mean_seconds`: compare them only between evaluations run al
 
     python benchmarks/plan_table.py [LABEL=]EVAL_FOLDER ... [--policies cem fast rank50 ...]
 
-A folder's label is its name unless given as LABEL=FOLDER. Columns follow `--policies`, else
+A folder's label is its name unless given as LABEL=FOLDER. FOLDER may be a comma list of
+evaluations of the same meshes at other `plan eval --seed`s: the row pools them, each policy's
+successes and trials summed over the folders that evaluated it (its interval recomputed, its
+seconds the trials' mean). Columns follow `--policies`, else
 the order in which the folders first name them. The figures are the evaluations' own (success:
 collision-free and robust quality above the threshold they were judged at); for trial-by-trial
 differences between two folders use `benchmarks/plan_compare.py`.
@@ -15,18 +18,51 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from plan.evaluate import wilson_interval  # noqa: E402
+from plan_compare import refuse_repeated_seeds  # noqa: E402
 
 
 def load(spec: str) -> tuple[str, dict]:
-    label, sep, folder = spec.partition("=")
-    path = Path(folder if sep else spec)
-    label = label if sep else path.name
-    result = path / "eval.json"
-    if not result.is_file():
-        raise SystemExit(f"{result}: no such file; give a folder whose `plan eval --out` has "
-                         "finished (a resumed evaluation writes it at its end).")
-    return label, json.loads(result.read_text())
+    label, sep, folders = spec.partition("=")
+    paths = [Path(part) for part in (folders if sep else spec).split(",") if part]
+    label = label if sep else ",".join(path.name for path in paths)
+    refuse_repeated_seeds(paths)
+    results = []
+    for path in paths:
+        result = path / "eval.json"
+        if not result.is_file():
+            raise SystemExit(f"{result}: no such file; give a folder whose `plan eval --out` has "
+                             "finished (a resumed evaluation writes it at its end).")
+        results.append(json.loads(result.read_text()))
+    return label, results[0] if len(results) == 1 else pooled(results)
+
+
+def pooled(results: list[dict]) -> dict:
+    """One eval.json's `policies` from several: successes and trials summed per policy."""
+    policies: dict[str, dict] = {}
+    for result in results:
+        for policy, stats in result["policies"].items():
+            into = policies.setdefault(policy, {"trials": 0, "successes": 0, "seconds": 0.0,
+                                                "timed": 0})
+            into["trials"] += stats["trials"]
+            into["successes"] += stats["successes"]
+            if "mean_seconds" in stats:
+                into["seconds"] += stats["mean_seconds"] * stats["trials"]
+                into["timed"] += stats["trials"]
+    out = {}
+    for policy, into in policies.items():
+        n, k = into["trials"], into["successes"]
+        out[policy] = {"trials": n, "successes": k, "success_rate": k / n,
+                       "ci95": list(wilson_interval(k, n))}
+        if into["timed"]:
+            out[policy]["mean_seconds"] = into["seconds"] / into["timed"]
+    return {"policies": out}
 
 
 def cell(stats: dict | None) -> str:

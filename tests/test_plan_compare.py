@@ -112,3 +112,22 @@ def test_pools_evaluations_of_other_seeds_folder_by_folder(tmp_path, capsys):
     b2 = _write(tmp_path / "b2", {"fast": [.003, 0, 0]}, poses=[0, 1, 0])
     with pytest.raises(SystemExit, match="trial 1 of folder 2: the two evaluations planned"):
         pc.compare(pc.trials(f"{a0},{a1}"), pc.trials(f"{b0},{b2}"), "fast", 0.002)
+
+
+def test_plan_table_pools_a_comma_list_of_evaluations(tmp_path, capsys):
+    pt = benchmark_module("plan_table")
+    for name, (k, n, sec) in {"s0": (3, 4, 0.5), "s1": (1, 4, 1.5)}.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "eval.json").write_text(json.dumps({"policies": {"fast": {
+            "trials": n, "successes": k, "success_rate": k / n, "ci95": [0, 1],
+            "mean_seconds": sec}}}))
+    pt.main([f"both={tmp_path / 's0'},{tmp_path / 's1'}"])
+    lines = capsys.readouterr().out.splitlines()
+    # 4 of 8 trials, the Wilson interval of 4/8, the seconds' mean over the 8 trials
+    lo, hi = pt.wilson_interval(4, 8)
+    assert lines[2] == f"| both | 8 | 50.0% [{lo:.1%}-{hi:.1%}] |  |"
+    assert "| both | 1.00 |" in lines
+    for name in ("s0", "s1"):
+        (tmp_path / name / "settings.json").write_text(json.dumps({"config": {"seed": 0}}))
+    with pytest.raises(SystemExit, match="both evaluated with seed 0"):
+        pt.main([f"{tmp_path / 's0'},{tmp_path / 's1'}"])
