@@ -6,9 +6,9 @@ plan (each policy's `mean_seconds`: compare them only between evaluations run al
     python benchmarks/plan_table.py [LABEL=]EVAL_FOLDER ... [--policies cem fast rank50 ...]
 
 A folder's label is its name unless given as LABEL=FOLDER. FOLDER may be a comma list of
-evaluations of the same meshes at other `plan eval --seed`s: the row pools them, each policy's
-successes and trials summed over the folders that evaluated it (its interval recomputed, its
-seconds the trials' mean). Columns follow `--policies`, else
+evaluations of the same meshes at other `plan eval --seed`s: the row pools them, for each
+policy that every one of them evaluated, successes and trials summed (its interval recomputed,
+its seconds the trials' mean). Columns follow `--policies`, else
 the order in which the folders first name them. The figures are the evaluations' own (success:
 collision-free and robust quality above the threshold they were judged at); for trial-by-trial
 differences between two folders use `benchmarks/plan_compare.py`.
@@ -44,10 +44,14 @@ def load(spec: str) -> tuple[str, dict]:
 
 
 def pooled(results: list[dict]) -> dict:
-    """One eval.json's `policies` from several: successes and trials summed per policy."""
+    """One eval.json's `policies` from several: successes and trials summed per policy, for the
+    policies every one of them evaluated."""
+    common = set.intersection(*(set(result["policies"]) for result in results))
     policies: dict[str, dict] = {}
     for result in results:
         for policy, stats in result["policies"].items():
+            if policy not in common:
+                continue
             into = policies.setdefault(policy, {"trials": 0, "successes": 0, "seconds": 0.0,
                                                 "timed": 0})
             into["trials"] += stats["trials"]

@@ -118,13 +118,16 @@ def test_plan_table_pools_a_comma_list_of_evaluations(tmp_path, capsys):
     pt = benchmark_module("plan_table")
     for name, (k, n, sec) in {"s0": (3, 4, 0.5), "s1": (1, 4, 1.5)}.items():
         (tmp_path / name).mkdir()
-        (tmp_path / name / "eval.json").write_text(json.dumps({"policies": {"fast": {
-            "trials": n, "successes": k, "success_rate": k / n, "ci95": [0, 1],
-            "mean_seconds": sec}}}))
+        stats = {"trials": n, "successes": k, "success_rate": k / n, "ci95": [0, 1],
+                 "mean_seconds": sec}
+        # only the first folder has an oracle: the pooled row leaves it out
+        policies = {"fast": stats, **({"oracle": stats} if name == "s0" else {})}
+        (tmp_path / name / "eval.json").write_text(json.dumps({"policies": policies}))
     pt.main([f"both={tmp_path / 's0'},{tmp_path / 's1'}"])
     lines = capsys.readouterr().out.splitlines()
     # 4 of 8 trials, the Wilson interval of 4/8, the seconds' mean over the 8 trials
     lo, hi = pt.wilson_interval(4, 8)
+    assert lines[0] == "| evaluation | trials | `fast` | best - oracle |"
     assert lines[2] == f"| both | 8 | 50.0% [{lo:.1%}-{hi:.1%}] |  |"
     assert "| both | 1.00 |" in lines
     for name in ("s0", "s1"):
