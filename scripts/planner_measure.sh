@@ -10,13 +10,16 @@
 # random and oracle, the paired comparisons and the table of them all (OUT/table.md); last, each
 # network behind its stage on the validation objects of its object split (`plan eval --split-side
 # val`: training meshes it never trained on), where the policy is chosen before reading the
-# held-out table (OUT/validation.md).
+# held-out table (OUT/validation.md); last, each network's chosen policy on three more sets of
+# held-out trials (`plan eval --seed 1,2,3`), pooled with the first (scripts/planner_seeds.sh:
+# OUT/pooled.md and the paired gaps).
 #   bash scripts/planner_measure.sh STUDY_WORK OUT
 # STUDY_WORK is a study work folder whose meshes are made (`benchmarks/study.py --work DIR
 # --budget cpu --max-steps 4` makes them: WORK/meshes/train and WORK/meshes/heldout); OUT (outside
 # the checkout) receives the datasets, runs and evaluations. Resumable: run it again after an
 # interruption and each build, run and evaluation continues where it stopped (a finished one is
-# checked and skipped). About 6 hours on 2 cores at 0.55 GQ-CNN 2.0 steps/s (fp32).
+# checked and skipped). About 6 hours on 2 cores at 0.55 GQ-CNN 2.0 steps/s (fp32), and about a
+# quarter of an hour more for the further held-out sets.
 # Environment (smaller values make a quick trial of the script itself): GRASPS (12), IMAGES (1),
 # MESH_GRASPS (48), MESH_IMAGES (2), EPOCHS (4), TRIALS (240), RERANK_OBJECTS (60),
 # RERANK_TRIALS (180), WORKERS (1), BATCH (128), EVERY (222: validations and checkpoints), POLICIES
@@ -24,7 +27,8 @@
 # datasets instead: give it an OUT of its own, with the datasets linked in to skip their builds),
 # PRECISION (auto: bf16 where the CPU computes it natively, else fp32; train/precision.py), AUG
 # (none; `all` or a list such as `sym,multz` trains both networks with those augmentations,
-# train/augment.py: give it an OUT of its own).
+# train/augment.py: give it an OUT of its own), SEEDS (1,2,3: the further held-out sets; empty
+# skips them).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ $# -ne 2 ]; then
@@ -113,3 +117,8 @@ for name in onpolicy mesh; do
 done
 python benchmarks/plan_table.py "on-policy + rerank, validation objects=$out/val-onpolicy-rerank" \
   "mesh + rerank, validation objects=$out/val-mesh-rerank" | tee "$out/validation.md"
+
+if [ -n "${SEEDS-1,2,3}" ]; then
+  echo "planner_measure: each network's chosen policy on more held-out sets (seeds ${SEEDS-1,2,3})"
+  SEEDS=${SEEDS-1,2,3} TRIALS=$trials bash scripts/planner_seeds.sh "$work" "$out" onpolicy mesh
+fi
