@@ -12,6 +12,11 @@ its seconds the trials' mean). Columns follow `--policies`, else
 the order in which the folders first name them. The figures are the evaluations' own (success:
 collision-free and robust quality above the threshold they were judged at); for trial-by-trial
 differences between two folders use `benchmarks/plan_compare.py`.
+
+With `--choose`, the script prints instead, a line a folder, the policy with the most successes
+among `--policies` (default: each the folder evaluated but `random` and `oracle`), a tie to the
+one named first: the choice on validation objects before the held-out ones are read
+(scripts/planner_seeds.sh).
 """
 
 from __future__ import annotations
@@ -100,12 +105,32 @@ def table(evaluations: list[tuple[str, dict]], policies: list[str]) -> list[str]
     return lines
 
 
+def chosen(result: dict, policies: list[str] | None = None) -> str:
+    """The policy of `result` (an eval.json) with the most successes among `policies` (default:
+    those it evaluated but random and oracle), a tie to the one named first."""
+    stats = result["policies"]
+    if policies:
+        candidates = [p for p in policies if p in stats]
+    else:
+        candidates = [p for p in stats if p not in ("random", "oracle")]
+    if not candidates:
+        named = ", ".join(policies) if policies else "a policy but random and oracle"
+        raise SystemExit(f"--choose: the evaluation holds none of {named}; give --policies it "
+                         "evaluated.")
+    return max(candidates, key=lambda p: (stats[p]["successes"], -candidates.index(p)))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("folders", nargs="+", metavar="[LABEL=]EVAL_FOLDER")
     parser.add_argument("--policies", nargs="*", help="columns, in order (default: every policy)")
+    parser.add_argument("--choose", action="store_true",
+                        help="print each folder's policy with the most successes among --policies")
     args = parser.parse_args(argv)
     evaluations = [load(spec) for spec in args.folders]
+    if args.choose:
+        print("\n".join(chosen(result, args.policies) for _, result in evaluations))
+        return
     policies = args.policies or list(dict.fromkeys(
         p for _, result in evaluations for p in result["policies"]))
     print("\n".join(table(evaluations, policies)))

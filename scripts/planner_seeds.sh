@@ -30,15 +30,8 @@ for name in "${names[@]}"; do
   done
 done
 
-chosen() {  # chosen EVAL_JSON: the policy with the most validation successes
-  python - "$1" <<'PY'
-import json, sys
-policies = json.load(open(sys.argv[1]))["policies"]
-order = [p for p in ("fast", "cem", "rank50") if p in policies]  # a tie goes to the faster
-if not order:
-    sys.exit(f"planner_seeds: {sys.argv[1]} evaluated none of fast, cem, rank50.")
-print(max(order, key=lambda p: (policies[p]["successes"], -order.index(p))))
-PY
+chosen() {  # chosen VAL_FOLDER: the policy with the most validation successes, a tie to the faster
+  python benchmarks/plan_table.py "$1" --choose --policies fast cem rank50
 }
 held() {  # held FOLDER SEED MODEL POLICY RERANK: plan eval on the held-out objects (or skip it)
   [ -s "$1/eval.json" ] || plan eval --model "$3" --meshes "$work/meshes/heldout" --trials "$trials" \
@@ -53,7 +46,7 @@ for s in ${seeds//,/ }; do
   oracle+=",$out/plan-random-oracle-s$s"
 done
 for name in "${names[@]}"; do
-  policy=$(chosen "$out/val-$name-rerank/eval.json")
+  policy=$(chosen "$out/val-$name-rerank")
   folders="$out/plan-$name-rerank"
   for s in ${seeds//,/ }; do
     echo "planner_seeds: $name ($policy, chosen on validation), seed $s"

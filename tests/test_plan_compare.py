@@ -134,3 +134,22 @@ def test_plan_table_pools_a_comma_list_of_evaluations(tmp_path, capsys):
         (tmp_path / name / "settings.json").write_text(json.dumps({"config": {"seed": 0}}))
     with pytest.raises(SystemExit, match="both evaluated with seed 0"):
         pt.main([f"{tmp_path / 's0'},{tmp_path / 's1'}"])
+
+
+def test_plan_table_chooses_the_policy_with_the_most_successes(tmp_path, capsys):
+    pt = benchmark_module("plan_table")
+
+    def result(**successes):
+        return {"policies": {p: {"trials": 8, "successes": k} for p, k in successes.items()}}
+
+    # the oracle and random are never chosen unless named; a tie goes to the policy named first
+    assert pt.chosen(result(cem=5, fast=4, oracle=7, random=6)) == "cem"
+    assert pt.chosen(result(cem=5, fast=5, rank50=5), ["fast", "cem", "rank50"]) == "fast"
+    assert pt.chosen(result(cem=5, fast=5, rank50=6), ["fast", "cem", "rank50"]) == "rank50"
+    assert pt.chosen(result(cem=5, rank50=5), ["fast", "cem", "rank50"]) == "cem"
+    with pytest.raises(SystemExit, match="holds none of fast; give --policies"):
+        pt.chosen(result(cem=5), ["fast"])
+    (tmp_path / "val").mkdir()
+    (tmp_path / "val" / "eval.json").write_text(json.dumps(result(cem=3, fast=4)))
+    pt.main([str(tmp_path / "val"), "--choose", "--policies", "fast", "cem"])
+    assert capsys.readouterr().out == "fast\n"
