@@ -118,7 +118,8 @@ done
 python benchmarks/plan_table.py "on-policy + rerank, validation objects=$out/val-onpolicy-rerank" \
   "mesh + rerank, validation objects=$out/val-mesh-rerank" | tee "$out/validation.md"
 
-if [ -n "${SEEDS-1,2,3}" ]; then
-  echo "planner_measure: each network's chosen policy on more held-out sets (seeds ${SEEDS-1,2,3})"
-  SEEDS=${SEEDS-1,2,3} TRIALS=$trials bash scripts/planner_seeds.sh "$work" "$out" onpolicy mesh
+seeds=${SEEDS-1,2,3}  # set but empty: no further sets
+if [ -n "$seeds" ]; then
+  echo "planner_measure: each network's chosen policy on more held-out sets (seeds $seeds)"
+  SEEDS=$seeds TRIALS=$trials bash scripts/planner_seeds.sh "$work" "$out" onpolicy mesh
 fi
